@@ -1,0 +1,306 @@
+"""Build the three test structures for the inspection planner and write them as binary PLY.
+
+Run with ``python assets/make_structures.py``. The script is fully deterministic (no randomness).
+Units are metres, z is up, every structure stands on z = 0 and is centred at x = y = 0.
+
+* ``sphere.ply``   - UV sphere, radius 10 m, exactly 960 triangles.
+* ``ssiv.ply``     - subsea isolation valve stand-in, about 4 x 3.2 x 2.6 m.
+* ``manifold.ply`` - subsea manifold, about 117 x 17 x 11 m.
+
+Parts are simply concatenated (no booleans), so they overlap and touch each other. That is on purpose:
+the planner must cope with surfaces no outside camera can see (plate undersides on the seabed, pipe
+bores, faces pressed against each other).
+"""
+
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+OUT_DIR = Path(__file__).resolve().parent
+X, Y, Z = np.eye(3)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# primitive parts
+# ----------------------------------------------------------------------------------------------------------
+def box(lo, hi):
+    """Axis-aligned box between the corners ``lo`` and ``hi``."""
+    return trimesh.creation.box(bounds=[lo, hi])
+
+
+def beam(p0, p1, width):
+    """Square beam of side ``width`` whose centre line runs from ``p0`` to ``p1`` (any direction)."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    axis = p1 - p0
+    transform = trimesh.geometry.align_vectors(X, axis)
+    transform[:3, 3] = (p0 + p1) / 2
+    return trimesh.creation.box(extents=[np.linalg.norm(axis), width, width], transform=transform)
+
+
+def pipe(p0, p1, r_out, r_in, sections):
+    """Hollow pipe (annulus) from ``p0`` to ``p1``; its bore is an inner surface that is hard to see."""
+    return trimesh.creation.annulus(r_min=r_in, r_max=r_out, segment=[p0, p1], sections=sections)
+
+
+def rod(p0, p1, radius, sections):
+    """Solid cylinder from ``p0`` to ``p1``."""
+    return trimesh.creation.cylinder(radius=radius, segment=[p0, p1], sections=sections)
+
+
+def flange(centre, axis, thickness, r_out, r_in, sections):
+    """Flange ring of the given thickness centred at ``centre`` with its normal along ``axis``."""
+    centre, axis = np.asarray(centre, float), np.asarray(axis, float)
+    half = axis / np.linalg.norm(axis) * thickness / 2
+    return pipe(centre - half, centre + half, r_out, r_in, sections)
+
+
+def ball(centre, radius, count):
+    """UV sphere (trimesh ``count`` = [latitude points, longitude sections / 2])."""
+    return trimesh.creation.uv_sphere(radius=radius, count=count).apply_translation(centre)
+
+
+def bolt_circle(centre, axis, pitch_radius, n_bolts, length, bolt_radius, sections):
+    """``n_bolts`` studs parallel to ``axis`` on a circle, e.g. through a pair of mating flanges."""
+    centre, axis = np.asarray(centre, float), np.asarray(axis, float) / np.linalg.norm(axis)
+    u = np.cross(axis, Z if abs(axis[2]) < 0.9 else X)
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    bolts = []
+    for angle in np.arange(n_bolts) * 2 * np.pi / n_bolts + np.pi / n_bolts:
+        c = centre + pitch_radius * (np.cos(angle) * u + np.sin(angle) * v)
+        bolts.append(rod(c - axis * length / 2, c + axis * length / 2, bolt_radius, sections))
+    return bolts
+
+
+def finish(parts):
+    """Concatenate parts, drop degenerate faces and put the lowest point at z = 0, centred in x, y."""
+    mesh = trimesh.util.concatenate(parts)
+    mesh.update_faces(mesh.nondegenerate_faces())
+    mesh.remove_unreferenced_vertices()
+    lo, hi = mesh.bounds
+    mesh.apply_translation([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
+    return mesh
+
+
+# ----------------------------------------------------------------------------------------------------------
+# sphere
+# ----------------------------------------------------------------------------------------------------------
+def make_sphere(radius=10.0, segments=32, rings=16):
+    """UV sphere with ``segments`` x ``rings`` -> 2 * segments * (rings - 1) = 960 triangles.
+
+    ``trimesh.creation.uv_sphere`` always uses an even number of latitude points (no equator ring), so the
+    profile is revolved directly; with 17 points the equator is a vertex ring and the extents are exact.
+    """
+    theta = np.linspace(0.0, np.pi, rings + 1)
+    profile = np.column_stack((np.sin(theta), -np.cos(theta))) * radius
+    return finish([trimesh.creation.revolve(profile, sections=segments)])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# SSIV (subsea isolation valve), about 4 x 3.2 x 2.6 m
+# ----------------------------------------------------------------------------------------------------------
+SSIV_SECTIONS = 128
+PLATE_TOP = 0.08
+PIPE_Z, PIPE_R, PIPE_BORE = 1.2, 0.2, 0.17
+
+
+def ssiv_frame(half_x=2.0, half_y=1.6, top=2.6, w=0.12):
+    """Base plate on the seabed plus a protective frame of box beams around the valve."""
+    parts = [box([-half_x, -half_y, 0.0], [half_x, half_y, PLATE_TOP])]  # underside hidden on z = 0
+    ix, iy = half_x - w, half_y - w
+    for sx in (-1, 1):
+        x0, x1 = sorted((sx * ix, sx * half_x))
+        for sy in (-1, 1):  # corner posts standing on the plate
+            y0, y1 = sorted((sy * iy, sy * half_y))
+            parts.append(box([x0, y0, PLATE_TOP], [x1, y1, top]))
+        for z0 in (PLATE_TOP, top - w):  # end rails (bottom and top), the pipes pass between them
+            parts.append(box([x0, -iy, z0], [x1, iy, z0 + w]))
+    for sy in (-1, 1):
+        y0, y1 = sorted((sy * iy, sy * half_y))
+        for z0 in (PLATE_TOP, 1.5, top - w):  # side rails: bottom, middle, top
+            parts.append(box([-ix, y0, z0], [ix, y1, z0 + w]))
+    for x0 in (-0.6, 0.6):  # lifting beams across the top
+        parts.append(box([x0 - w / 2, -iy, top - w], [x0 + w / 2, iy, top]))
+    return parts
+
+
+def ssiv_body(radius=0.7):
+    """Spherical valve body pressed into a support block standing on the base plate."""
+    block = box([-0.5, -0.5, PLATE_TOP], [0.5, 0.5, PIPE_Z - radius + 0.05])
+    return [block, ball([0.0, 0.0, PIPE_Z], radius, count=[40, SSIV_SECTIONS // 2])]
+
+
+def ssiv_actuator(z_base=1.8):
+    """Bonnet, actuator cylinder, cap and position indicator on top of the body."""
+    s = SSIV_SECTIONS
+    return [
+        rod([0, 0, z_base], [0, 0, 2.0], 0.3, s),  # bonnet neck, partly inside the body
+        rod([0, 0, 1.95], [0, 0, 2.03], 0.42, s),  # bonnet flange
+        rod([0, 0, 2.03], [0, 0, 2.33], 0.35, s),  # actuator
+        rod([0, 0, 2.33], [0, 0, 2.38], 0.38, s),  # cap
+        rod([0, 0, 2.38], [0, 0, 2.46], 0.08, s),  # position indicator
+    ]
+
+
+def ssiv_spool(sign):
+    """Flanged, hollow pipe spool leaving the body along +x (sign = 1) or -x (sign = -1)."""
+    s = SSIV_SECTIONS
+    at = lambda x: [sign * x, 0.0, PIPE_Z]  # noqa: E731
+    axis = sign * X
+    x0, x1 = sorted((sign * 1.1, sign * 1.3))
+    parts = [
+        pipe(at(0.4), at(1.56), PIPE_R, PIPE_BORE, s),  # starts inside the body
+        flange(at(0.65), axis, 0.1, 0.32, PIPE_BORE, s),  # hub flange, partly buried in the body
+        flange(at(1.53), axis, 0.06, 0.34, PIPE_BORE, s),  # mating flange pair, faces pressed together
+        flange(at(1.59), axis, 0.06, 0.34, PIPE_BORE, s),
+        pipe(at(1.56), at(1.93), PIPE_R, PIPE_BORE, s),  # short stub
+        flange(at(1.91), axis, 0.08, 0.34, PIPE_BORE, s),  # end flange
+        box([x0, -0.15, PLATE_TOP], [x1, 0.15, PIPE_Z - PIPE_R + 0.02]),  # pipe support, pressed against it
+    ]
+    parts += bolt_circle(at(1.56), axis, 0.28, 8, 0.18, 0.02, 12)
+    return parts
+
+
+def make_ssiv():
+    return finish(ssiv_frame() + ssiv_body() + ssiv_actuator() + ssiv_spool(1) + ssiv_spool(-1))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# manifold, about 117 x 17 x 11 m
+# ----------------------------------------------------------------------------------------------------------
+MUD_TOP = 0.4
+HEADER_Y, HEADER_Z, HEADER_R, HEADER_BORE = (-4.0, 0.0, 4.0), 2.5, 0.5, 0.42
+HEADER_SECTIONS, BRANCH_SECTIONS = 64, 40
+BRANCH_R, BRANCH_BORE = 0.25, 0.2
+
+
+def mudmats():
+    """Three flat mudmats on the seabed; their undersides on z = 0 are hidden."""
+    return [box([x0, -8.5, 0.0], [x1, 8.5, MUD_TOP]) for x0, x1 in ((-58.5, -20.5), (-19, 19), (20.5, 58.5))]
+
+
+def manifold_frame(half_x=57.5, half_y=8.5, top=11.0, w=0.5, n_bays=12):
+    """Protective frame: longitudinal chords, uprights, cross members, a roof beam and side diagonals."""
+    stations = np.linspace(-half_x + w / 2, half_x - w / 2, n_bays + 1)
+    iy = half_y - w
+    parts = []
+    for sy in (-1, 1):
+        y0, y1 = sorted((sy * iy, sy * half_y))
+        for z0 in (MUD_TOP, 5.5, top - w):  # chords along the full length
+            parts.append(box([-half_x, y0, z0], [half_x, y1, z0 + w]))
+        for x in stations:  # uprights standing on the mudmats
+            parts.append(box([x - w / 2, y0, MUD_TOP + w], [x + w / 2, y1, top - w]))
+        yc = sy * (half_y - w / 2)
+        for i, (xa, xb) in enumerate(zip(stations[:-1], stations[1:])):  # alternating side diagonals
+            for za, zb in ((MUD_TOP + w, 5.5), (6.0, top - w)):  # lower and upper panel
+                za, zb = (za, zb) if i % 2 == 0 else (zb, za)
+                parts.append(beam([xa, yc, za], [xb, yc, zb], w * 0.6))
+    for x in stations:  # cross members at the bottom and at the top
+        for z0 in (MUD_TOP, top - w):
+            parts.append(box([x - w / 2, -iy, z0], [x + w / 2, iy, z0 + w]))
+    parts.append(box([-half_x + w, -w / 2, top - w], [half_x - w, w / 2, top]))  # roof beam
+    return parts
+
+
+def header(y, joints=(-42.0, -14.0, 14.0, 42.0), end=56.0):
+    """Hollow header along x made of spools joined by pressed-together flange pairs, on support blocks."""
+    s, t = HEADER_SECTIONS, 0.15
+    at = lambda x: [x, y, HEADER_Z]  # noqa: E731
+    stations = [-end, *joints, end]
+    parts = [pipe(at(a), at(b), HEADER_R, HEADER_BORE, s) for a, b in zip(stations[:-1], stations[1:])]
+    for x in joints:
+        parts += [flange(at(x + d), X, t, 0.8, HEADER_BORE, s) for d in (-t / 2, t / 2)]  # pressed pair
+    parts += [flange(at(sx * (end - t / 2)), X, t, 0.8, HEADER_BORE, s) for sx in (-1, 1)]
+    for x in (-52.0, -28.0, -10.0, 10.0, 28.0, 52.0):  # supports from mudmat to header
+        parts.append(box([x - 0.4, y - 0.3, MUD_TOP], [x + 0.4, y + 0.3, HEADER_Z - HEADER_R + 0.05]))
+    return parts
+
+
+def branch(x, y, z_top, y_end):
+    """Riser from a header with a valve block between two flanges, an elbow and a sideways run to a hub."""
+    s = BRANCH_SECTIONS
+    r, bore = BRANCH_R, BRANCH_BORE
+    parts = [
+        pipe([x, y, HEADER_Z], [x, y, 3.6], r, bore, s),  # tee stub starts inside the header
+        flange([x, y, 3.65], Z, 0.1, 0.45, bore, s),  # flange pressed against the valve block
+        box([x - 0.5, y - 0.5, 3.7], [x + 0.5, y + 0.5, 4.7]),  # valve block
+        flange([x, y, 4.75], Z, 0.1, 0.45, bore, s),
+        rod([x + 0.5, y, 4.2], [x + 1.0, y, 4.2], 0.3, s),  # valve actuator on the block face
+        rod([x + 1.0, y, 4.2], [x + 1.08, y, 4.2], 0.35, s),  # actuator cap
+        pipe([x, y, 4.8], [x, y, z_top], r, bore, s),  # upper riser
+        ball([x, y, z_top], r, count=[10, 16]),  # elbow
+        pipe([x, y, z_top], [x, y_end, z_top], r, bore, s),  # sideways run
+        flange([x, y_end, z_top], Y, 0.15, 0.5, bore, s),  # connection hub
+    ]
+    return parts
+
+
+def make_manifold():
+    parts = mudmats() + manifold_frame()
+    branch_x = (-49.0, -35.0, -21.0, -7.0, 7.0, 21.0, 35.0, 49.0)
+    for k, y in enumerate(HEADER_Y):
+        parts += header(y)
+        z_top = 7.0 + k  # runs of different headers at different heights
+        for i, x0 in enumerate(branch_x):
+            side = np.sign(y) if y != 0 else (-1.0) ** i
+            parts += branch(x0 + 1.5 * (k - 1), y, z_top, side * 7.2)
+    return finish(parts)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# checks and output
+# ----------------------------------------------------------------------------------------------------------
+STRUCTURES = {
+    # name: (builder, (min triangles, max triangles), target extents, relative extent tolerance)
+    "sphere": (make_sphere, (960, 960), (20.0, 20.0, 20.0), 0.01),
+    "ssiv": (make_ssiv, (20_000, 30_000), (4.0, 3.2, 2.6), 0.10),
+    "manifold": (make_manifold, (80_000, 100_000), (117.0, 17.0, 11.0), 0.10),
+}
+
+
+def check(name, mesh, n_range, target, tol):
+    n = len(mesh.faces)
+    assert n_range[0] <= n <= n_range[1], f"{name}: {n} triangles not in {n_range}"
+    assert np.allclose(mesh.extents, target, rtol=tol, atol=0), f"{name}: extents {mesh.extents} vs {target}"
+    assert mesh.bounds[0][2] == 0.0, f"{name}: min z = {mesh.bounds[0][2]}"
+    assert np.allclose(mesh.bounds.mean(axis=0)[:2], 0.0, atol=1e-9), f"{name}: not centred in x, y"
+    assert mesh.area_faces.min() > 0.0, f"{name}: degenerate triangles"
+
+
+def embree_check(meshes):
+    """Optional: the meshes load into an embree scene and a downward ray hits each of them."""
+    try:
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+    except ImportError:
+        print("embreex not available, skipping embree check")
+        return
+    for name, mesh in meshes.items():
+        scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(scene, mesh.triangles.astype(np.float32))
+        top = mesh.bounds[1][2] + 1.0
+        origins = np.array([[0.0, 0.0, top], [0.3, 0.2, top]], dtype=np.float32)
+        directions = np.array([[0.0, 0.0, -1.0]] * 2, dtype=np.float32)
+        hits = scene.run(origins, directions)
+        assert (hits >= 0).all(), f"{name}: embree rays missed"
+    print("embree check ok")
+
+
+def main():
+    meshes = {}
+    for name, (build, n_range, target, tol) in STRUCTURES.items():
+        mesh = build()
+        check(name, mesh, n_range, target, tol)
+        path = OUT_DIR / f"{name}.ply"
+        mesh.export(path, file_type="ply")  # binary PLY
+        loaded = trimesh.load(path, force="mesh")
+        assert len(loaded.faces) == len(mesh.faces), f"{name}: reloaded {len(loaded.faces)} faces"
+        ext = " x ".join(f"{e:.3f}" for e in mesh.extents)
+        print(f"{name:9s} triangles={len(mesh.faces):6d}  extents={ext} m  area={mesh.area:.2f} m^2")
+        meshes[name] = mesh
+    embree_check(meshes)
+
+
+if __name__ == "__main__":
+    main()
