@@ -1,0 +1,3 @@
+from mocpp_app.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""One module per `mocpp` subcommand; each defines `register(subparsers)` setting `func`."""

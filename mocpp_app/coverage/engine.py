@@ -1,0 +1,40 @@
+"""The coverage-engine interface and its factory.
+
+An engine renders triangle IDs for camera views and returns the union of visible triangles.
+`raster` (OpenGL ID buffers) is the fast main engine; `embree` (ray casting every pixel) is the
+reference it is checked against and the fallback where no GL context can be made.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from mocpp_app.coverage.views import CameraViews
+from mocpp_app.errors import MocppError
+
+ENGINES = ("raster", "embree")
+
+
+class CoverageEngine(Protocol):
+    name: str
+    frames_rendered: int
+
+    def visible(self, views: list[CameraViews]) -> np.ndarray:
+        """Sorted uint32 IDs of the triangles seen (first hit, within near..far) in any view."""
+        ...
+
+
+def make_engine(name: str, vertices: np.ndarray, faces: np.ndarray) -> CoverageEngine:
+    """`auto` picks raster when a GL context can be created, embree otherwise."""
+    if name not in (*ENGINES, "auto"):
+        raise MocppError(f"unknown coverage engine {name!r}; use one of auto, {', '.join(ENGINES)}")
+    if name in ("raster", "auto"):
+        from mocpp_app.coverage.raster import RasterEngine, gl_available
+
+        if name == "raster" or gl_available():
+            return RasterEngine(vertices, faces)
+    from mocpp_app.coverage.embree_engine import EmbreeEngine
+
+    return EmbreeEngine(vertices, faces)

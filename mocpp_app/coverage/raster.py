@@ -1,0 +1,189 @@
+"""Main coverage engine: offscreen OpenGL renders triangle IDs (gl_PrimitiveID) into an R32UI buffer.
+
+A compute shader then sets one bit per visible triangle in a bitset that stays on the GPU across all
+views of an edge, so only n_faces/8 bytes are read back per edge. Faces are sorted into spatial
+chunks; a view draws only the chunks that can intersect its frustum (depth <= far).
+moderngl holds the GIL: use one engine per process to use several cores.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mocpp_app.coverage.views import CameraViews
+from mocpp_app.errors import MocppError
+
+VERTEX_SHADER = """
+#version 430
+in vec3 in_position;
+uniform mat4 mvp;
+void main() { gl_Position = mvp * vec4(in_position, 1.0); }
+"""
+
+FRAGMENT_SHADER = """
+#version 430
+uniform uint id_offset;
+out uint face_id;
+void main() { face_id = uint(gl_PrimitiveID) + id_offset + 1u; }
+"""
+
+# One invocation scans a 16-pixel row strip and sets a bit only where the ID changes: atomics on the
+# same word from every pixel of a large triangle serialise badly (4x slower on llvmpipe).
+MARK_SHADER = """
+#version 430
+layout(local_size_x = 8, local_size_y = 32) in;
+layout(r32ui, binding = 0) readonly uniform uimage2D ids;
+layout(std430, binding = 1) buffer Seen { uint bits[]; };
+void main() {
+    int y = int(gl_GlobalInvocationID.y);
+    int x0 = int(gl_GlobalInvocationID.x) * 16;
+    ivec2 size = imageSize(ids);
+    if (y >= size.y) return;
+    uint last = 0u;
+    for (int x = x0; x < min(x0 + 16, size.x); ++x) {
+        uint id = imageLoad(ids, ivec2(x, y)).r;
+        if (id != last && id != 0u) { uint j = id - 1u; atomicOr(bits[j >> 5], 1u << (j & 31u)); }
+        last = id;
+    }
+}
+"""
+_gl_ok: bool | None = None
+
+
+def create_context():
+    """A headless OpenGL 4.3 context through EGL (Mesa llvmpipe on a CPU, the GPU where there is one)."""
+    import moderngl
+
+    try:
+        return moderngl.create_standalone_context(backend="egl", require=430)
+    except Exception as exc:
+        raise MocppError(f"no OpenGL 4.3 context through EGL ({str(exc).splitlines()[0][:100]})") from None
+
+
+def gl_available() -> bool:
+    global _gl_ok
+    if _gl_ok is None:
+        try:
+            create_context().release()
+            _gl_ok = True
+        except MocppError:
+            _gl_ok = False
+    return _gl_ok
+
+
+def perspective(tan_half: float, near: float, far: float) -> np.ndarray:
+    m = np.zeros((4, 4))
+    m[0, 0] = m[1, 1] = 1.0 / tan_half
+    m[2, 2] = -(far + near) / (far - near)
+    m[2, 3] = -2.0 * far * near / (far - near)
+    m[3, 2] = -1.0
+    return m
+
+
+def look_at(eye: np.ndarray, forward: np.ndarray, up: np.ndarray) -> np.ndarray:
+    right = np.cross(forward, up)
+    m = np.eye(4)
+    m[0, :3], m[1, :3], m[2, :3] = right, up, -forward
+    m[:3, 3] = -m[:3, :3] @ eye
+    return m
+
+
+def spatial_chunks(centroids: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Face order grouped by cubic cell of side `size`, and the start offsets of each group."""
+    cells = np.floor((centroids - centroids.min(axis=0)) / size).astype(np.int64)
+    _, inverse = np.unique(cells, axis=0, return_inverse=True)
+    order = np.argsort(inverse.ravel(), kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(inverse.ravel()[order]) != 0])
+    return order, starts
+
+
+class RasterEngine:
+    name = "raster"
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, chunk_size: float | None = None) -> None:
+        self.ctx = create_context()
+        self.n_faces = len(faces)
+        tri = np.asarray(vertices, dtype=np.float64)[faces]
+        centroids = tri.mean(axis=1)
+        size = chunk_size or max(float(np.ptp(vertices, axis=0).max()) / 16.0, 1.0)
+        self.order, starts = spatial_chunks(centroids, size)
+        ends = np.r_[starts[1:], len(faces)]
+        self.chunk_start, self.chunk_count = starts, ends - starts
+        sorted_tri = tri[self.order]
+        chunk_of = np.repeat(np.arange(len(starts)), self.chunk_count)
+        lo = np.full((len(starts), 3), np.inf)
+        hi = np.full((len(starts), 3), -np.inf)
+        np.minimum.at(lo, chunk_of, sorted_tri.min(axis=1))
+        np.maximum.at(hi, chunk_of, sorted_tri.max(axis=1))
+        self.chunk_centre = 0.5 * (lo + hi)
+        self.chunk_radius = 0.5 * np.linalg.norm(hi - lo, axis=1)
+
+        self._vbo = self.ctx.buffer(sorted_tri.astype("f4").tobytes())
+        self._prog = self.ctx.program(vertex_shader=VERTEX_SHADER, fragment_shader=FRAGMENT_SHADER)
+        self._vao = self.ctx.vertex_array(self._prog, [(self._vbo, "3f", "in_position")])
+        self._mark = self.ctx.compute_shader(MARK_SHADER)
+        self._bits = self.ctx.buffer(reserve=4 * ((self.n_faces + 31) // 32 + 1))
+        self._targets: dict[int, tuple] = {}  # resolution -> (ID texture, framebuffer)
+        self.frames_rendered = 0
+
+    def _target(self, n: int):
+        if n not in self._targets:
+            ids = self.ctx.texture((n, n), 1, dtype="u4")
+            depth = self.ctx.depth_texture((n, n))
+            self._targets[n] = (ids, self.ctx.framebuffer(color_attachments=[ids], depth_attachment=depth))
+        return self._targets[n]
+
+    def _chunks_in_view(self, views: CameraViews, k: int) -> np.ndarray:
+        cam = views.camera
+        v = self.chunk_centre - views.eyes[k]
+        r = self.chunk_radius
+        z = v @ views.forward[k]
+        slack = r * np.sqrt(1.0 + cam.tan_half_fov**2)
+        ok = (z > cam.near - r) & (z < cam.far + r)
+        ok &= np.abs(v @ views.right[k]) <= z * cam.tan_half_fov + slack
+        ok &= np.abs(v @ views.up[k]) <= z * cam.tan_half_fov + slack
+        return np.flatnonzero(ok)
+
+    def visible(self, views: list[CameraViews]) -> np.ndarray:
+        import moderngl
+
+        ctx = self.ctx
+        self._bits.clear()
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.disable(moderngl.CULL_FACE)
+        for group in views:
+            cam = group.camera
+            ids, fbo = self._target(cam.resolution)
+            proj = perspective(cam.tan_half_fov, cam.near, cam.far)
+            groups_x, groups_y = (cam.resolution + 127) // 128, (cam.resolution + 31) // 32
+            for k in range(len(group)):
+                chunks = self._chunks_in_view(group, k)
+                self.frames_rendered += 1
+                if len(chunks) == 0:
+                    continue
+                fbo.use()
+                fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
+                mvp = proj @ look_at(group.eyes[k], group.forward[k], group.up[k])
+                self._prog["mvp"].write(mvp.T.astype("f4").tobytes())
+                for start, count in self._runs(chunks):
+                    self._prog["id_offset"].value = int(start)
+                    self._vao.render(moderngl.TRIANGLES, vertices=3 * int(count), first=3 * int(start))
+                ids.bind_to_image(0, read=True, write=False)
+                self._bits.bind_to_storage_buffer(1)
+                self._mark.run(groups_x, groups_y, 1)
+        ctx.memory_barrier()
+        bits = np.frombuffer(self._bits.read(), dtype="<u4")
+        seen_sorted = np.unpackbits(bits.view(np.uint8), bitorder="little")[: self.n_faces].astype(bool)
+        return np.sort(self.order[seen_sorted]).astype(np.uint32)
+
+    def _runs(self, chunks: np.ndarray):
+        """Merge adjacent chunks into contiguous draw ranges (start face, face count)."""
+        starts = self.chunk_start[chunks]
+        counts = self.chunk_count[chunks]
+        breaks = np.flatnonzero(starts[1:] != starts[:-1] + counts[:-1]) + 1
+        run_start = np.split(starts, breaks)
+        run_count = np.split(counts, breaks)
+        return [(s[0], c.sum()) for s, c in zip(run_start, run_count)]
+
+    def close(self) -> None:
+        self.ctx.release()

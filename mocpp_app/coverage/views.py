@@ -1,0 +1,83 @@
+"""Camera poses of the snapshots taken along an edge (every `snapshot_spacing`, both ends included)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mocpp_app.geometry.headings import look_directions
+from mocpp_app.settings import CameraSpec
+
+Z = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class CameraViews:
+    """K poses of one camera: eye positions and orthonormal forward/up/right axes, each (K, 3)."""
+
+    camera: CameraSpec
+    eyes: np.ndarray
+    forward: np.ndarray
+    up: np.ndarray
+
+    @property
+    def right(self) -> np.ndarray:
+        return np.cross(self.forward, self.up)
+
+    def __len__(self) -> int:
+        return len(self.eyes)
+
+
+def snapshot_positions(a: np.ndarray, b: np.ndarray, spacing: float) -> np.ndarray:
+    """Evenly spaced points from a to b, at most `spacing` apart, both ends included (symmetric in a, b)."""
+    length = float(np.linalg.norm(np.asarray(b) - np.asarray(a)))
+    n = 1 if length == 0 else int(np.ceil(length / spacing - 1e-9)) + 1
+    t = np.linspace(0.0, 1.0, max(n, 1 if length == 0 else 2))[:, None]
+    return np.asarray(a, dtype=np.float64) + t * (np.asarray(b, dtype=np.float64) - np.asarray(a))
+
+
+def camera_axes(look: np.ndarray, pitch_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Forward and image-up axes of a camera pitched from the horizontal look direction."""
+    p = np.radians(pitch_deg)
+    forward = np.cos(p) * look + np.sin(p) * Z
+    up = -np.sin(p) * look + np.cos(p) * Z
+    return forward, up
+
+
+def edge_views(
+    a: np.ndarray,
+    b: np.ndarray,
+    cameras: tuple[CameraSpec, ...],
+    centre: np.ndarray,
+    spacing: float,
+) -> list[CameraViews]:
+    """Every camera's poses at every snapshot along the edge a-b (the same for b-a)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    lo, hi = (a, b) if tuple(a) <= tuple(b) else (b, a)  # canonical order: identical views both ways
+    eyes = snapshot_positions(lo, hi, spacing)
+    look = look_directions(lo[None], hi[None], centre)[0]
+    out = []
+    for cam in cameras:
+        forward, up = camera_axes(look, cam.pitch_deg)
+        k = len(eyes)
+        out.append(CameraViews(cam, eyes, np.tile(forward, (k, 1)), np.tile(up, (k, 1))))
+    return out
+
+
+def pixel_rays(views: CameraViews) -> tuple[np.ndarray, np.ndarray]:
+    """Origins and directions (K*H*W, 3) through pixel centres; each direction has view-axis
+    component 1, so a ray's parameter is the depth along the view axis (how GL clips)."""
+    cam = views.camera
+    n = cam.resolution
+    s = (2.0 * (np.arange(n) + 0.5) / n - 1.0) * cam.tan_half_fov
+    x, y = np.meshgrid(s, -s)  # rows top to bottom
+    x, y = x.ravel(), y.ravel()
+    dirs = (
+        views.forward[:, None, :]
+        + x[None, :, None] * views.right[:, None, :]
+        + y[None, :, None] * views.up[:, None, :]
+    )
+    origins = np.broadcast_to(views.eyes[:, None, :], dirs.shape)
+    return origins.reshape(-1, 3), dirs.reshape(-1, 3)

@@ -1,0 +1,79 @@
+"""The candidate-waypoint grid: a regular lattice in the padded bounding box, away from the structure."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mocpp_app.geometry.distance import MeshDistance
+from mocpp_app.geometry.structure import Structure
+from mocpp_app.settings import ModelSettings
+
+
+@dataclass(frozen=True, eq=False)
+class CandidateGrid:
+    """Candidate waypoints: `points[i]` sits at lattice cell `cells[i]` of a (nx, ny, nz) lattice."""
+
+    points: np.ndarray  # (N, 3)
+    cells: np.ndarray  # (N, 3) integer lattice coordinates
+    origin: np.ndarray  # (3,) position of cell (0, 0, 0)
+    spacing: float
+    shape: tuple[int, int, int]
+
+    @property
+    def count(self) -> int:
+        return len(self.points)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "count": self.count,
+            "wp_interval": round(self.spacing, 6),
+            "shape": list(self.shape),
+            "origin": [round(float(x), 6) for x in self.origin],
+        }
+
+    def lattice_positions(self) -> np.ndarray:
+        """Every lattice position (nx, ny, nz, 3), kept or not (circling traces the blocked cells)."""
+        axes = [self.origin[k] + self.spacing * np.arange(self.shape[k]) for k in range(3)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+    def index_of_cells(self) -> np.ndarray:
+        """(nx, ny, nz) array holding each cell's waypoint ID, or -1 where the cell was removed."""
+        ids = np.full(self.shape, -1, dtype=np.int64)
+        ids[tuple(self.cells.T)] = np.arange(self.count)
+        return ids
+
+
+def build_grid(structure: Structure, settings: ModelSettings, distance: MeshDistance) -> CandidateGrid:
+    """Lattice over the box padded by `pad` in x, y and on top (never below the base), spaced so about
+    `volume_scaling` cells fill it; points within `buffer` of the mesh or enclosed by it are removed,
+    and (if `drop_far_points`) so are points with no geometry within the far plane."""
+    lo, hi = structure.bounds.copy()
+    lo[:2] -= settings.pad
+    hi[:2] += settings.pad
+    hi[2] += settings.pad
+    spacing = float(np.cbrt(np.prod(hi - lo) / settings.volume_scaling))
+    shape = tuple(int(np.floor((hi[k] - lo[k]) / spacing + 1e-9)) + 1 for k in range(3))
+    cells = np.indices(shape).reshape(3, -1).T
+    points = lo + spacing * cells
+    keep = distance.points_clear(points, settings.buffer)
+    if settings.drop_far_points:
+        keep &= distance.nearest(points) <= settings.far
+    keep[keep] &= ~enclosed(structure, points[keep])
+    return CandidateGrid(points[keep], cells[keep], lo, spacing, shape)  # type: ignore[arg-type]
+
+
+def enclosed(structure: Structure, points: np.ndarray) -> np.ndarray:
+    """True for points from which every one of 26 lattice directions hits the mesh (inside or sealed)."""
+    from mocpp_app.coverage.raycast import RayScene
+
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    dirs = np.array([d for d in np.ndindex(3, 3, 3) if d != (1, 1, 1)], dtype=np.float64) - 1.0
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    scene = RayScene(structure.vertices, structure.faces)
+    origins = np.repeat(points, len(dirs), axis=0)
+    hit = scene.first_hit(origins, np.tile(dirs, (len(points), 1)), 0.0, np.inf) >= 0
+    return hit.reshape(len(points), len(dirs)).all(axis=1)

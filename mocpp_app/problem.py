@@ -1,0 +1,206 @@
+"""The inspection problem every planner and the workbench receive (OMPL's ProblemDefinition, pymoo's
+Problem): the structure, settings, candidate grid, coverage engine, energy and collision model.
+
+Plans are waypoint sequences, given as grid IDs or as (N, 3) positions. Both objectives are minimised:
+coverage_score = 1 - covered_area / total_area, and energy (with collision penalties).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+
+from mocpp_app.coverage.cache import EdgeCache, EdgeRecord, edge_key
+from mocpp_app.coverage.service import VisibilityService
+from mocpp_app.energy import edge_lengths, path_energy
+from mocpp_app.errors import MocppError
+from mocpp_app.geometry.distance import MeshDistance
+from mocpp_app.geometry.grid import CandidateGrid, build_grid
+from mocpp_app.geometry.headings import look_directions, yaw_degrees
+from mocpp_app.geometry.structure import Structure
+from mocpp_app.settings import ModelSettings
+
+Plan = Sequence[int] | np.ndarray
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Scores of one plan."""
+
+    coverage_score: float
+    energy: float
+    collisions: int
+    covered: np.ndarray  # (F,) bool: triangles seen by some non-colliding edge
+    covered_area: float
+    total_area: float
+    edge_collides: np.ndarray  # (E,) bool
+
+    @property
+    def objectives(self) -> tuple[float, float]:
+        return (self.coverage_score, self.energy)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "coverage_score": round(self.coverage_score, 6),
+            "energy": round(self.energy, 6),
+            "collisions": self.collisions,
+            "covered_area": round(self.covered_area, 6),
+            "total_area": round(self.total_area, 6),
+        }
+
+
+def dedupe_consecutive(points: np.ndarray, ids: np.ndarray | None = None):
+    """Drop waypoints equal to their predecessor (a zero-length edge carries no meaning)."""
+    if len(points) == 0:
+        return points, ids
+    keep = np.r_[True, np.any(np.abs(np.diff(points, axis=0)) > 1e-9, axis=1)]
+    return points[keep], (None if ids is None else ids[keep])
+
+
+class InspectionProblem:
+    """Structure + settings + grid + coverage engine + energy model; evaluates plans (thread-safe)."""
+
+    def __init__(
+        self,
+        structure: Structure,
+        settings: ModelSettings | None = None,
+        engine: str = "auto",
+        workers: int = 1,
+        cache_bytes: int = 2 * 1024**3,
+    ) -> None:
+        self.structure = structure
+        self.settings = settings or ModelSettings()
+        self.cache = EdgeCache(cache_bytes)
+        self.visibility = VisibilityService(
+            structure.vertices, structure.faces, self.settings, structure.centre, engine, workers
+        )
+        self._lock = threading.Lock()
+
+    # -- model parts -------------------------------------------------------------------------
+    @cached_property
+    def distance(self) -> MeshDistance:
+        return MeshDistance(self.structure)
+
+    @cached_property
+    def grid(self) -> CandidateGrid:
+        return build_grid(self.structure, self.settings, self.distance)
+
+    @property
+    def collision_penalty(self) -> float:
+        return self.settings.collision_factor * self.structure.longest_side
+
+    @property
+    def face_areas(self) -> np.ndarray:
+        return self.structure.face_areas
+
+    def describe(self) -> dict[str, Any]:
+        return {"structure": self.structure.describe(), "settings": self.settings.to_dict()}
+
+    # -- plans ---------------------------------------------------------------------------------
+    def positions(self, plan: Plan) -> tuple[np.ndarray, np.ndarray | None]:
+        """(N, 3) positions and grid IDs (None for free positions), consecutive duplicates removed."""
+        arr = np.asarray(plan)
+        if arr.ndim == 2 and arr.shape[1] == 3:
+            points = arr.astype(np.float64)
+            if not np.isfinite(points).all():
+                raise MocppError("plan has NaN or infinite waypoint coordinates")
+            return dedupe_consecutive(points)
+        if arr.ndim == 1 and (arr.size == 0 or np.issubdtype(arr.dtype, np.integer)):
+            ids = arr.astype(np.int64)
+            if ids.size and (ids.min() < 0 or ids.max() >= self.grid.count):
+                raise MocppError(f"plan refers to waypoint IDs outside 0..{self.grid.count - 1}")
+            return dedupe_consecutive(self.grid.points[ids], ids)
+        raise MocppError("a plan is a list of waypoint IDs or a list of [x, y, z] positions")
+
+    def yaw_degrees(self, points: np.ndarray) -> np.ndarray:
+        """Heading of the horizontal camera on each edge (what the robot does on the edge)."""
+        if len(points) < 2:
+            return np.zeros(0)
+        return yaw_degrees(look_directions(points[:-1], points[1:], self.structure.centre))
+
+    # -- edges -----------------------------------------------------------------------------------
+    def edge_records(self, a: np.ndarray, b: np.ndarray) -> list[EdgeRecord]:
+        """Records of edges a[i]-b[i], computing (in one batch) only those not cached yet."""
+        keys = [edge_key(p, q) for p, q in zip(a, b)]
+        records: dict = {}
+        missing: dict = {}
+        for k, p, q in zip(keys, a, b):
+            if k in records or k in missing:
+                continue
+            rec = self.cache.get(k)
+            if rec is None:
+                missing[k] = (p, q)
+            else:
+                records[k] = rec
+        if missing:
+            mk = list(missing)
+            pa = np.array([missing[k][0] for k in mk])
+            pb = np.array([missing[k][1] for k in mk])
+            clear = self.distance.segments_clear(pa, pb, self.settings.safety_buffer)
+            todo = [i for i in range(len(mk)) if clear[i]]
+            sets = self.visibility.compute([(pa[i], pb[i]) for i in todo])
+            empty = np.zeros(0, dtype=np.uint32)
+            computed = dict(zip(todo, sets))
+            for i, k in enumerate(mk):
+                rec = EdgeRecord(computed.get(i, empty), not bool(clear[i]))
+                self.cache.put(k, rec)
+                records[k] = rec
+        return [records[k] for k in keys]
+
+    # -- evaluation --------------------------------------------------------------------------------
+    def evaluate(self, plan: Plan) -> Evaluation:
+        return self.evaluate_many([plan])[0]
+
+    def evaluate_many(self, plans: Sequence[Plan]) -> list[Evaluation]:
+        """Score plans; all their uncached edges are computed together (in parallel with workers)."""
+        paths = [self.positions(p)[0] for p in plans]
+        a = [pts[:-1] for pts in paths]
+        b = [pts[1:] for pts in paths]
+        flat_a = np.concatenate(a) if a else np.zeros((0, 3))
+        flat_b = np.concatenate(b) if b else np.zeros((0, 3))
+        with self._lock:
+            records = self.edge_records(flat_a, flat_b) if len(flat_a) else []
+        out, start = [], 0
+        for pts in paths:
+            n = max(len(pts) - 1, 0)
+            out.append(self._score(pts, records[start : start + n]))
+            start += n
+        return out
+
+    def _score(self, points: np.ndarray, records: list[EdgeRecord]) -> Evaluation:
+        areas = self.face_areas
+        covered = np.zeros(len(areas), dtype=bool)
+        collides = np.array([r.collides for r in records], dtype=bool)
+        seen = [r.visible for r in records if not r.collides]
+        if seen:
+            covered[np.concatenate(seen)] = True
+        covered_area = float(areas[covered].sum())
+        total = float(areas.sum())
+        n_coll = int(collides.sum())
+        energy = path_energy(points, self.settings.w_trans, self.settings.w_rot)
+        return Evaluation(
+            coverage_score=1.0 - covered_area / total,
+            energy=energy + n_coll * self.collision_penalty,
+            collisions=n_coll,
+            covered=covered,
+            covered_area=covered_area,
+            total_area=total,
+            edge_collides=collides,
+        )
+
+    def edge_lengths(self, points: np.ndarray) -> np.ndarray:
+        return edge_lengths(points)
+
+    def close(self) -> None:
+        self.visibility.close()
+
+    def __enter__(self) -> InspectionProblem:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
