@@ -1,0 +1,1 @@
+"""Analysis: hypervolume, attainment, statistics and reports over run files."""

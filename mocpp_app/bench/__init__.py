@@ -1,0 +1,1 @@
+"""Benchmarks (`mocpp bench ...`): print one figure a line, ratios against a baseline of the same run."""
