@@ -47,9 +47,9 @@ class Param:
             raise MocppError(f"parameter {self.name} must be a {self.kind.__name__}, got {value!r}") from None
         if self.choices is not None and v not in self.choices:
             raise MocppError(f"parameter {self.name} must be one of {self.choices}, got {v!r}")
-        if isinstance(v, int | float) and not isinstance(v, bool):
-            if self.low is not None and v < self.low or self.high is not None and v > self.high:
-                raise MocppError(f"parameter {self.name}={v} is outside [{self.low}, {self.high}]")
+        numeric = isinstance(v, int | float) and not isinstance(v, bool)
+        if numeric and (self.low is not None and v < self.low or self.high is not None and v > self.high):
+            raise MocppError(f"parameter {self.name}={v} is outside [{self.low}, {self.high}]")
         return v
 
 
