@@ -126,7 +126,7 @@ def structure_from_bytes(data: bytes, filename: str, name: str | None = None, so
     vertices = np.asarray(loaded.vertices, dtype=np.float64)
     faces = np.asarray(loaded.faces, dtype=np.int64).reshape(-1, 3)
     if len(faces) == 0 or len(vertices) == 0:
-        raise MocppError(f"{filename}: the mesh has no faces")
+        raise MocppError(f"{filename}: no triangles could be read (not a mesh, or a mesh without faces)")
     if not np.isfinite(vertices).all():
         raise MocppError(f"{filename}: the mesh has NaN or infinite vertex coordinates")
     if faces.min() < 0 or faces.max() >= len(vertices):

@@ -1,0 +1,40 @@
+"""Shared fixtures: real bundled structures and small-resolution problems (fast, real engines)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from mocpp_app.geometry.structure import Structure, load_structure, structure_from_bytes
+from mocpp_app.problem import InspectionProblem
+from mocpp_app.settings import ModelSettings
+
+
+@pytest.fixture(scope="session")
+def sphere() -> Structure:
+    return load_structure("sphere")
+
+
+@pytest.fixture(scope="session")
+def sphere_problem(sphere) -> InspectionProblem:
+    """The sphere at 64x64 px: every model rule as at reference, images small enough for tests."""
+    problem = InspectionProblem(sphere, ModelSettings(resolution=64), engine="raster")
+    yield problem
+    problem.close()
+
+
+def mesh_structure(mesh: trimesh.Trimesh, name: str = "test") -> Structure:
+    """A Structure from an in-memory trimesh, through the same validation as files."""
+    return structure_from_bytes(mesh.export(file_type="ply"), f"{name}.ply", name=name)
+
+
+def plane_mesh(x: float, size: float, cells: int, centre=(0.0, 0.0)) -> trimesh.Trimesh:
+    """A square plane at constant x, facing -x, split into cells x cells squares (2 triangles each)."""
+    s = np.linspace(-size / 2, size / 2, cells + 1)
+    yy, zz = np.meshgrid(s + centre[0], s + centre[1], indexing="ij")
+    verts = np.stack([np.full(yy.size, x), yy.ravel(), zz.ravel()], axis=1)
+    idx = np.arange(yy.size).reshape(cells + 1, cells + 1)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    return trimesh.Trimesh(verts, faces, process=False)

@@ -1,0 +1,70 @@
+"""The core commands as users run them: JSON out, one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+
+def mocpp(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "mocpp_app", *args], capture_output=True, text=True, timeout=300
+    )
+
+
+def test_structures_lists_name_triangles_extents_area():
+    out = mocpp("structures")
+    assert out.returncode == 0
+    rows = {line.split()[0]: line.split() for line in out.stdout.splitlines()}
+    assert set(rows) == {"sphere", "ssiv", "manifold"}
+    assert rows["sphere"][1] == "960" and float(rows["sphere"][2]) == 20.0
+    assert len(rows["ssiv"]) == 6 and "," not in out.stdout
+
+
+def test_grid_prints_count_and_spacing():
+    out = mocpp("grid", "--structure", "sphere", "--pad", "4", "--buffer", "2", "--volume-scaling", "1000")
+    data = json.loads(out.stdout)
+    assert data["count"] > 500 and np.isclose(data["wp_interval"], np.cbrt(28 * 28 * 24 / 1000), atol=1e-5)
+    coarser = json.loads(mocpp("grid", "--structure", "sphere", "--volume-scaling", "200").stdout)
+    assert coarser["count"] < data["count"]
+
+
+def test_evaluate_a_hand_written_ring(tmp_path):
+    t = np.linspace(0, 2 * np.pi, 13)
+    ring = [[14 * np.cos(a), 14 * np.sin(a), 10.0] for a in t]
+    plan = tmp_path / "ring.json"
+    plan.write_text(json.dumps({"waypoints": ring}))
+    out = mocpp("evaluate", "--structure", "sphere", str(plan), "--resolution", "128")
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    chord = 2 * 14 * np.sin(np.pi / 12)
+    assert np.isclose(data["energy"], 0.1 * 12 * chord + 11 * (1 - np.cos(np.pi / 6)), atol=1e-5)
+    assert data["collisions"] == 0 and 0 < data["coverage_score"] < 1
+    assert np.isclose(data["total_area"], 1246.57, atol=0.01)
+    assert set(data) == {"coverage_score", "energy", "collisions", "covered_area", "total_area"}
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path):
+    bad_json = tmp_path / "bad.json"
+    bad_json.write_text("{not json")
+    short = tmp_path / "short.json"
+    short.write_text(json.dumps({"waypoints": [[0, 0, 0]]}))
+    junk = tmp_path / "junk.stl"
+    junk.write_bytes(b"\x00junk")
+    cases = [
+        ("evaluate", "--structure", "nope", str(short)),
+        ("evaluate", "--structure", "sphere", str(bad_json)),
+        ("evaluate", "--structure", "sphere", str(short)),
+        ("evaluate", "--structure", str(junk), str(short)),
+        ("grid", "--structure", "sphere", "--pad", "-1"),
+        ("grid", "--structure", "sphere", "--near", "20"),
+    ]
+    for case in cases:
+        out = mocpp(*case)
+        assert out.returncode == 2, (case, out.stderr)
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("mocpp: error:"), (case, out.stderr)
+        assert "Traceback" not in out.stderr

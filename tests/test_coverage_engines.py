@@ -1,0 +1,124 @@
+"""Both coverage engines against geometry whose answer is known, and against each other."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+from conftest import mesh_structure, plane_mesh
+
+from mocpp_app.coverage.engine import make_engine
+from mocpp_app.coverage.views import CameraViews, edge_views, snapshot_positions
+from mocpp_app.settings import CameraSpec, ModelSettings
+
+ENGINES = ("raster", "embree")
+
+
+def look_along_x(camera: CameraSpec, eyes=((0.0, 0.0, 0.0),)) -> list[CameraViews]:
+    eyes = np.asarray(eyes, dtype=float)
+    k = len(eyes)
+    return [CameraViews(camera, eyes, np.tile([1.0, 0, 0], (k, 1)), np.tile([0, 0, 1.0], (k, 1)))]
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_plane_at_known_distance_shows_the_frustum_footprint(engine):
+    d, cell = 5.0, 0.05
+    mesh = plane_mesh(d, 10.0, 200)
+    cam = CameraSpec("h", 0.0, fov_deg=46.0, resolution=256)
+    seen = make_engine(engine, mesh.vertices, mesh.faces).visible(look_along_x(cam))
+    area = mesh.area_faces[seen].sum()
+    side = 2 * d * math.tan(math.radians(23.0))
+    # Whole triangles count: the seen area exceeds the footprint by at most one cell ring.
+    assert side**2 <= area <= (side + 2 * cell * math.sqrt(2)) ** 2
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_far_plane_clips_by_depth(engine):
+    near_tri = plane_mesh(9.95, 0.2, 1)
+    far_tri = plane_mesh(10.05, 0.2, 1, centre=(0.5, 0.0))
+    mesh = trimesh.util.concatenate([near_tri, far_tri])
+    cam = CameraSpec("h", 0.0, resolution=128, near=0.1, far=10.0)
+    seen = set(make_engine(engine, mesh.vertices, mesh.faces).visible(look_along_x(cam)).tolist())
+    assert seen == {0, 1}  # the two triangles of the plane just inside; none of the one beyond
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_depth_is_measured_along_the_view_axis_not_the_ray(engine):
+    # At the image corner a ray at depth 9.9 has length 9.9 * sqrt(1 + 2 tan^2(23)) = 11.0 > far:
+    # it must still be seen, because GL-style clipping uses depth.
+    t = math.tan(math.radians(23.0)) * 9.9
+    corner = plane_mesh(9.9, 0.3, 1, centre=(t - 0.1, t - 0.1))
+    cam = CameraSpec("h", 0.0, resolution=128)
+    seen = make_engine(engine, corner.vertices, corner.faces).visible(look_along_x(cam))
+    assert len(seen) > 0
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_occluder_hides_what_is_behind_it(engine):
+    back = plane_mesh(8.0, 12.0, 60)
+    occluder = plane_mesh(3.0, 1.0, 1)
+    mesh = trimesh.util.concatenate([back, occluder])
+    cam = CameraSpec("h", 0.0, resolution=256)
+    seen = make_engine(engine, mesh.vertices, mesh.faces).visible(look_along_x(cam))
+    n_back = len(back.faces)
+    assert {n_back, n_back + 1} <= set(seen.tolist())
+    centres = back.triangles_center[seen[seen < n_back]]
+    shadow = 8.0 / 3.0 * 0.5  # the occluder's half-width projected onto the back plane
+    hidden = (np.abs(centres[:, 1]) < shadow - 0.3) & (np.abs(centres[:, 2]) < shadow - 0.3)
+    assert not hidden.any()
+
+
+def test_engines_agree_on_the_sphere_and_the_valve(sphere):
+    from mocpp_app.geometry.structure import load_structure
+
+    for structure in (sphere, load_structure("ssiv")):
+        settings = ModelSettings(resolution=256)
+        raster = make_engine("raster", structure.vertices, structure.faces)
+        embree = make_engine("embree", structure.vertices, structure.faces)
+        areas = structure.face_areas
+        lo, hi = structure.bounds
+        span = hi - lo
+        rng = np.random.default_rng(1)
+        both = only_r = only_e = 0.0
+        for _ in range(4):
+            a = lo + rng.uniform([-0.6, -0.6, 0.1], [1.6, 1.6, 1.3]) * span
+            b = a + rng.normal(size=3) * span.max() * 0.3
+            views = edge_views(a, b, settings.cameras(), structure.centre, settings.snapshot_spacing)
+            r = set(raster.visible(views).tolist())
+            e = set(embree.visible(views).tolist())
+            both += areas[list(r & e)].sum()
+            only_r += areas[list(r - e)].sum()
+            only_e += areas[list(e - r)].sum()
+        assert both > 0
+        assert both / (both + only_e) > 0.98  # recall of raster against embree, area weighted
+        assert both / (both + only_r) > 0.98  # precision
+
+
+def test_snapshots_include_both_ends_and_respect_spacing():
+    pts = snapshot_positions(np.zeros(3), np.array([5.0, 0, 0]), 2.0)
+    assert np.allclose(pts[0], 0) and np.allclose(pts[-1], [5, 0, 0])
+    assert len(pts) == 4 and np.diff(pts[:, 0]).max() <= 2.0
+    rev = snapshot_positions(np.array([5.0, 0, 0]), np.zeros(3), 2.0)
+    assert np.allclose(np.sort(pts[:, 0]), np.sort(rev[:, 0]))
+
+
+def test_views_of_an_edge_are_the_same_both_ways(sphere):
+    cams = ModelSettings().cameras()
+    a, b = np.array([14.0, 0, 10]), np.array([12.0, 8, 12])
+    for fwd, back in zip(
+        edge_views(a, b, cams, sphere.centre, 2.0), edge_views(b, a, cams, sphere.centre, 2.0)
+    ):
+        assert np.allclose(fwd.eyes, back.eyes) and np.allclose(fwd.forward, back.forward)
+    horizontal = edge_views(a, b, cams, sphere.centre, 2.0)[0]
+    d = (b - a) * np.array([1, 1, 0])
+    assert abs(horizontal.forward[0] @ d) < 1e-9  # perpendicular to the edge in x-y
+    assert horizontal.forward[0] @ (sphere.centre - a) > 0  # facing the structure
+    down = edge_views(a, b, cams, sphere.centre, 2.0)[1]
+    assert np.allclose(down.forward[0], [0, 0, -1])
+
+
+def test_mesh_structure_helper_keeps_faces():
+    s = mesh_structure(plane_mesh(1.0, 1.0, 2))
+    assert s.triangles == 8

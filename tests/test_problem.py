@@ -1,0 +1,82 @@
+"""InspectionProblem: edge cache, energy, collisions, grid, plan evaluation."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from mocpp_app.energy import path_energy
+from mocpp_app.geometry.distance import MeshDistance
+
+
+def test_edge_both_ways_gives_one_set_and_hits_the_cache(sphere_problem):
+    p = sphere_problem
+    a, b = np.array([[14.0, 1.0, 9.0]]), np.array([[13.0, 7.0, 12.0]])
+    (first,) = p.edge_records(a, b)
+    computed, hits = p.visibility.edges_computed, p.cache.hits
+    (again,) = p.edge_records(b, a)
+    assert again is first
+    assert p.visibility.edges_computed == computed and p.cache.hits == hits + 1
+    assert len(first.visible) > 0 and not first.collides
+    assert first.visible.dtype == np.uint32 and np.all(np.diff(first.visible.astype(np.int64)) > 0)
+
+
+def test_energy_of_a_polyline_with_turns_by_hand():
+    pts = np.array([[0, 0, 0], [2, 0, 0], [2, 3, 0], [2, 3, 4], [0, 3, 4]], dtype=float)
+    # lengths 2 + 3 + 4 + 2 = 11; turns of 90, 90 and 90 degrees cost 1 each
+    assert np.isclose(path_energy(pts, 0.1, 1.0), 0.1 * 11 + 3.0)
+    # a 180 degree reversal costs 2, a straight continuation 0
+    assert np.isclose(path_energy(np.array([[0, 0, 0], [1, 0, 0], [0, 0, 0.0]]), 0.1, 1.0), 0.2 + 2.0)
+    assert np.isclose(path_energy(np.array([[0, 0, 0], [1, 0, 0], [3, 0, 0.0]]), 0.5, 1.0), 1.5)
+
+
+def test_edge_through_the_sphere_collides_and_one_two_metres_outside_does_not(sphere, sphere_problem):
+    d = sphere_problem.distance
+    c = sphere.centre
+    through = d.segments_clear(c + [-15, 0, 0], c + [15, 0, 0], 1.5)
+    outside = d.segments_clear(c + [12.0, -6, 0], c + [12.0, 6, 0], 1.5)
+    grazing = d.segments_clear(c + [11.0, -6, 0], c + [11.0, 6, 0], 1.5)  # 1 m from the surface
+    assert not through[0] and outside[0] and not grazing[0]
+
+
+def test_distance_bounds_agree_with_trimesh_exactly(sphere):
+    d = MeshDistance(sphere)
+    pts = np.random.default_rng(0).uniform(-16, 16, size=(400, 3)) + sphere.centre
+    _, exact, _ = trimesh.proximity.closest_point(sphere.mesh, pts)
+    for thr in (0.5, 1.5, 2.0):
+        assert np.array_equal(d.points_clear(pts, thr), exact > thr)
+
+
+def test_collision_penalty_and_discarded_observations(sphere, sphere_problem):
+    p = sphere_problem
+    c = sphere.centre
+    clear = np.array([c + [14, -4, 0], c + [14, 4, 0]])
+    colliding = np.array([c + [14, -4, 0], c + [14, 4, 0], c + [-14, 4, 0]])  # second edge cuts through
+    e1, e2 = p.evaluate(clear), p.evaluate(colliding)
+    assert e1.collisions == 0 and e2.collisions == 1
+    assert np.array_equal(e1.covered, e2.covered)  # what the colliding edge saw does not count
+    expected = path_energy(colliding, 0.1, 1.0) + 2 * sphere.longest_side
+    assert np.isclose(e2.energy, expected)
+
+
+def test_grid_is_above_the_base_and_outside_the_buffer(sphere, sphere_problem):
+    g = sphere_problem.grid
+    assert g.count > 500
+    assert g.points[:, 2].min() >= sphere.base_z
+    _, dist, _ = trimesh.proximity.closest_point(sphere.mesh, g.points)
+    assert dist.min() > sphere_problem.settings.buffer
+    inside = np.linalg.norm(g.points - sphere.centre, axis=1) < 10
+    assert not inside.any()
+    assert np.isclose(g.spacing, np.cbrt(28 * 28 * 24 / 1000))
+
+
+def test_ring_plan_scores(sphere, sphere_problem):
+    t = np.linspace(0, 2 * np.pi, 13)
+    ring = np.stack([14 * np.cos(t), 14 * np.sin(t), np.full_like(t, 10.0)], axis=1)
+    ev = sphere_problem.evaluate(ring)
+    chord = 2 * 14 * np.sin(np.pi / 12)
+    assert np.isclose(ev.energy, 0.1 * 12 * chord + 11 * (1 - np.cos(np.pi / 6)))
+    assert ev.collisions == 0
+    assert 0.3 < ev.coverage_score < 0.8  # a ring at the equator sees a band, not everything
+    ids = [0, 1, 1, 2]
+    assert sphere_problem.positions(ids)[0].shape == (3, 3)  # consecutive duplicate dropped

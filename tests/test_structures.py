@@ -1,0 +1,62 @@
+"""Loading structures: bundled ones, user meshes, and every kind of bad file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from mocpp_app.errors import MocppError
+from mocpp_app.geometry.structure import load_structure, structure_from_bytes
+
+
+def test_bundled_structures_have_the_reference_sizes():
+    sphere, ssiv, manifold = (load_structure(n) for n in ("sphere", "ssiv", "manifold"))
+    assert sphere.triangles == 960 and np.allclose(sphere.extents, 20, atol=0.01)
+    assert 20_000 <= ssiv.triangles <= 30_000 and np.allclose(ssiv.extents, [4, 3.2, 2.6], rtol=0.1)
+    assert 80_000 <= manifold.triangles <= 100_000
+    assert np.allclose(manifold.extents, [117, 17, 11], rtol=0.1)
+    assert sphere.base_z == 0.0
+
+
+def test_a_multi_part_glb_scene_is_merged(tmp_path):
+    scene = trimesh.Scene(
+        [trimesh.creation.box(), trimesh.creation.icosphere(subdivisions=1).apply_translation([3, 0, 0])]
+    )
+    path = tmp_path / "two.glb"
+    path.write_bytes(scene.export(file_type="glb"))
+    s = load_structure(path)
+    assert s.triangles == 12 + 80
+
+
+def test_zero_area_triangles_are_dropped_and_counted():
+    mesh = trimesh.creation.box()
+    faces = np.vstack([mesh.faces, [[0, 0, 1], [2, 2, 2]]])
+    data = trimesh.Trimesh(mesh.vertices, faces, process=False).export(file_type="ply")
+    s = structure_from_bytes(data, "box.ply")
+    assert s.triangles == 12 and s.dropped_degenerate == 2
+
+
+@pytest.mark.parametrize(
+    ("filename", "content", "message"),
+    [
+        ("empty.stl", b"", "empty"),
+        ("junk.stl", b"\x00\x01garbage" * 3, "no triangles"),
+        ("nan.obj", b"v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "NaN"),
+        ("points.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no triangles"),
+        ("flat.obj", b"v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n", "zero area"),
+        ("mesh.xyz", b"1 2 3", "unsupported"),
+    ],
+)
+def test_bad_meshes_give_one_line_errors(filename, content, message):
+    with pytest.raises(MocppError) as info:
+        structure_from_bytes(content, filename)
+    text = str(info.value)
+    assert message in text and "\n" not in text and filename in text
+
+
+def test_unknown_structure_and_missing_file_name_the_problem(tmp_path):
+    with pytest.raises(MocppError, match="unknown structure 'nope'"):
+        load_structure("nope")
+    with pytest.raises(MocppError, match="no such mesh file"):
+        load_structure(tmp_path / "missing.stl")
