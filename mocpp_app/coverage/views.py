@@ -71,13 +71,10 @@ def pixel_rays(views: CameraViews) -> tuple[np.ndarray, np.ndarray]:
     component 1, so a ray's parameter is the depth along the view axis (how GL clips)."""
     cam = views.camera
     n = cam.resolution
-    s = (2.0 * (np.arange(n) + 0.5) / n - 1.0) * cam.tan_half_fov
+    s = ((2.0 * (np.arange(n) + 0.5) / n - 1.0) * cam.tan_half_fov).astype(np.float32)
     x, y = np.meshgrid(s, -s)  # rows top to bottom
-    x, y = x.ravel(), y.ravel()
-    dirs = (
-        views.forward[:, None, :]
-        + x[None, :, None] * views.right[:, None, :]
-        + y[None, :, None] * views.up[:, None, :]
-    )
-    origins = np.broadcast_to(views.eyes[:, None, :], dirs.shape)
+    x, y = x.ravel()[None, :, None], y.ravel()[None, :, None]
+    f, r, u = (np.asarray(v, dtype=np.float32)[:, None, :] for v in (views.forward, views.right, views.up))
+    dirs = f + x * r + y * u
+    origins = np.broadcast_to(np.asarray(views.eyes, dtype=np.float32)[:, None, :], dirs.shape)
     return origins.reshape(-1, 3), dirs.reshape(-1, 3)
