@@ -1,0 +1,50 @@
+"""`mocpp report DIR`: statistics, attainment surfaces and figures of an experiment, as HTML + JSON."""
+
+from __future__ import annotations
+
+from mocpp_app.commands.common import note
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "report",
+        help="summarise an experiment folder: report.html and summary.json",
+        description=(
+            "Reads DIR/experiment.json and DIR/runs/<treatment>/<i>.json; writes DIR/summary.json and "
+            "an HTML report with plotly figures (self-contained, plotly.js embedded once)."
+        ),
+    )
+    p.add_argument("dir", metavar="DIR", help="a folder made by `mocpp experiment`")
+    p.add_argument("--out", metavar="HTML", help="report file (default DIR/report.html)")
+    p.add_argument(
+        "--compare",
+        metavar="A,B",
+        help="the two treatments whose EAFs are differenced (default nsga2-seeded,nsga2 when present)",
+    )
+    p.add_argument("--no-png", action="store_true", help="skip PNG export even when kaleido is installed")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from mocpp_app.analysis.experiment import split_list
+    from mocpp_app.analysis.report import build_report
+
+    compare = split_list(args.compare) if args.compare else None
+    summary = build_report(args.dir, args.out, compare, pngs=not args.no_png)
+    width = max(len(n) for n in summary["treatments"])
+    for name, t in summary["treatments"].items():
+        lo, hi = t["hv_ci"]
+        ci = f"[{lo:.4g}, {hi:.4g}]" if lo is not None else "[n/a]"
+        print(
+            f"{name:<{width}}  runs {t['n_runs']:>3}  hv median {t['hv_median']:.4g} {ci}  "
+            f"evaluations {t['evaluations_median']:g}  runtime {t['runtime_median']:.1f} s"
+        )
+    for p in summary["pairwise"]:
+        pv = "n/a" if p["p_value"] is None else f"{p['p_value']:.3g}"
+        a12 = "n/a" if p["a12"] is None else f"{p['a12']:.3f}"
+        print(f"{p['a']} vs {p['b']}: Mann-Whitney p {pv}, A12 {a12} ({p['magnitude']})")
+    note(args, f"wrote {summary['report']} and {args.dir.rstrip('/')}/summary.json")
+    for f in summary["figures"]:
+        note(args, f"wrote {f}")
+    return 0
