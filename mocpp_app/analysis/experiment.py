@@ -34,6 +34,7 @@ from mocpp_app.runs import RUN_FORMAT, now_iso, read_json, write_json_atomic
 
 EXPERIMENT_FORMAT = "mocpp-experiment/1"
 EXPERIMENT_FILE = "experiment.json"
+DASK_CONNECT_TIMEOUT = "15s"
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]+(\[[^\[\]/\\]*\])?$")
 
 
@@ -258,12 +259,14 @@ def run_is_complete(path: Path, job: Job) -> bool:
     except MocppError:
         return False
     planner = run.get("planner") or {}
+    written = planner.get("params") or {}
+    wanted = _jsonable(job.params)
     return (
         run.get("format") == RUN_FORMAT
         and not run.get("cancelled", False)
         and planner.get("name") == job.planner
         and planner.get("seed") == job.seed
-        and planner.get("params") == _jsonable(job.params)
+        and all(written.get(k) == v for k, v in wanted.items())  # a planner may record more
         and (run.get("experiment") or {}).get("treatment") == job.treatment
     )
 
@@ -483,7 +486,7 @@ def _run_dask(todo: list[Job], address: str, finish) -> None:
     except ImportError:
         raise MocppError("--dask needs dask.distributed: pip install 'dask[distributed]'") from None
     try:
-        client = Client(address, timeout="15s")
+        client = Client(address, timeout=DASK_CONNECT_TIMEOUT)
     except (OSError, TimeoutError, ValueError) as exc:
         raise MocppError(f"cannot connect to the Dask scheduler at {address}: {exc}") from None
     try:

@@ -1,0 +1,317 @@
+"""Experiments and reports: treatments and sweeps, scheduling, resume, process pool, Dask, report files.
+
+The scheduling tests use a tiny planner defined here (random plans really evaluated on the sphere at
+32x32 px), so they are fast yet go through the real runner, run files and problem; the end-to-end test
+runs the real circling and NSGA-II planners through the `mocpp` command line.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mocpp_app.analysis.experiment import (
+    Experiment,
+    Treatment,
+    expand_sweeps,
+    load_runs,
+    parse_treatment,
+    prepare,
+    run_experiment,
+    split_list,
+)
+from mocpp_app.analysis.report import build_report
+from mocpp_app.errors import MocppError
+from mocpp_app.planners.base import Param, Planner, PlannerResult, PlanRecord, Progress
+from mocpp_app.runs import write_json_atomic
+from mocpp_app.settings import ModelSettings
+
+SETTINGS = ModelSettings(resolution=32)
+
+
+def needs_runner() -> None:
+    pytest.importorskip("mocpp_app.planners.runner", reason="the runner has not landed")
+
+
+REF = (1.01, 300.0)
+
+
+class TinyRandomPlanner(Planner):
+    """Random waypoint sequences, really evaluated; `quality` biases toward longer plans (more coverage)."""
+
+    name = "tinyrandom"
+    label = "tiny random (tests)"
+    params = (
+        Param("plans", 4, "plans per run", 1, 50),
+        Param("length", 3, "waypoints per plan", 2, 20),
+    )
+
+    def solve(self, problem, params, seed, termination, callback=None) -> PlannerResult:
+        t0 = time.monotonic()
+        rng = np.random.default_rng(seed)
+        ids = [rng.integers(0, problem.grid.count, params["length"]) for _ in range(params["plans"])]
+        evs = problem.evaluate_many(ids)
+        plans = [
+            PlanRecord(
+                problem.grid.points[i], tuple(int(x) for x in i), e.coverage_score, e.energy, e.collisions
+            )
+            for i, e in zip(ids, evs)
+        ]
+        obj = np.array([p.objectives for p in plans])
+        hist = [Progress(0, len(plans), time.monotonic() - t0, obj, obj, 0.0)]
+        if callback:
+            callback(hist[0])
+        return PlannerResult(self.name, params, seed, plans, hist, len(plans), time.monotonic() - t0)
+
+
+def tiny_experiment(out: Path, treatments=None, runs: int = 2) -> Experiment:
+    if treatments is None:
+        treatments = [
+            parse_treatment("tinyrandom[length=2]"),
+            parse_treatment("tinyrandom[length=6]"),
+        ]
+    exp = Experiment(
+        out=out,
+        structure="sphere",
+        settings=SETTINGS.to_dict(),
+        treatments=treatments,
+        runs=runs,
+        engine="raster",
+        reference_point=REF,
+        structure_info={"name": "sphere"},
+    )
+    return prepare(exp)
+
+
+# -- treatments ----------------------------------------------------------------------------------------
+def test_treatment_names_map_to_planner_and_params() -> None:
+    seeded = parse_treatment("nsga2-seeded")
+    plain = parse_treatment("nsga2")
+    assert (seeded.planner, seeded.params["seeded"]) == ("nsga2", True)
+    assert (plain.planner, plain.params["seeded"]) == ("nsga2", False)
+    small = parse_treatment(
+        "nsga2[pop_size=8,generations=2]", overrides={"generations": "5", "p_seeded": "0.5"}
+    )
+    assert small.name == "nsga2[pop_size=8,generations=2]"
+    assert small.params["pop_size"] == 8 and small.params["generations"] == 2  # the name wins
+    assert small.params["p_seeded"] == 0.5  # an override applies where the name is silent
+    assert parse_treatment("circling").params == parse_treatment("circling", {"pop_size": "8"}).params
+    assert split_list("a[x=1,y=2],b, c") == ["a[x=1,y=2]", "b", "c"]
+    for bad in ("nope", "circling-seeded", "nsga2[pop_size=abc]", "nsga2[pop_size]", "nsga2[x=1]", "a/b"):
+        with pytest.raises(MocppError):
+            parse_treatment(bad)
+
+
+def test_sweeps_multiply_treatments() -> None:
+    base = [parse_treatment("nsga2-seeded"), parse_treatment("circling")]
+    out = expand_sweeps(base, ["nsga2.p_mutation=0.1,0.2", "nsga2.pop_size=8,12"])
+    names = [t.name for t in out]
+    assert names == [
+        "nsga2-seeded[p_mutation=0.1,pop_size=8]",
+        "nsga2-seeded[p_mutation=0.1,pop_size=12]",
+        "nsga2-seeded[p_mutation=0.2,pop_size=8]",
+        "nsga2-seeded[p_mutation=0.2,pop_size=12]",
+        "circling",
+    ]
+    assert out[3].params["p_mutation"] == 0.2 and out[3].params["pop_size"] == 12 and out[3].params["seeded"]
+    for bad in ("nsga2.nope=1", "nsga2.pop_size=2", "nsga2=1", "moead2.x=1", "circling"):
+        with pytest.raises(MocppError):
+            expand_sweeps(base, [bad])
+
+
+# -- scheduling and resume -----------------------------------------------------------------------------
+def test_runs_are_written_and_resume_skips_finished(tmp_path: Path) -> None:
+    needs_runner()
+    exp = tiny_experiment(tmp_path)
+    out = run_experiment(exp, processes=1)
+    assert len(out) == 4 and not any(o.skipped or o.error for o in out)
+    files = sorted(tmp_path.glob("runs/*/*.json"))
+    assert [f.relative_to(tmp_path).as_posix() for f in files] == [
+        "runs/tinyrandom[length=2]/0.json",
+        "runs/tinyrandom[length=2]/1.json",
+        "runs/tinyrandom[length=6]/0.json",
+        "runs/tinyrandom[length=6]/1.json",
+    ]
+    runs = [json.loads(f.read_text()) for f in files]
+    assert [r["planner"]["seed"] for r in runs] == [0, 1, 0, 1]  # distinct per run, common across treatments
+    assert runs[0]["plans"] != runs[1]["plans"]
+    assert runs[0]["experiment"] == {"treatment": "tinyrandom[length=2]", "index": 0}
+    mtimes = {f: f.stat().st_mtime_ns for f in files}
+
+    again = run_experiment(tiny_experiment(tmp_path), processes=1)
+    assert all(o.skipped for o in again)
+    assert {f: f.stat().st_mtime_ns for f in files} == mtimes
+
+    files[1].unlink()  # lost
+    files[2].write_text('{"format": "mocpp-run/1", "plans": [')  # torn write
+    third = run_experiment(tiny_experiment(tmp_path), processes=1)
+    ran = sorted((o.job.treatment, o.job.index) for o in third if not o.skipped)
+    assert ran == [("tinyrandom[length=2]", 1), ("tinyrandom[length=6]", 0)]
+    assert files[0].stat().st_mtime_ns == mtimes[files[0]]
+    assert json.loads(files[1].read_text())["plans"] == runs[1]["plans"]  # same seed, same run
+
+    # more runs extend the experiment; other parameters under the same name are refused
+    more = run_experiment(tiny_experiment(tmp_path, runs=3), processes=1)
+    assert sum(not o.skipped for o in more) == 2
+    with pytest.raises(MocppError, match="other parameters"):
+        tiny_experiment(
+            tmp_path, [Treatment("tinyrandom[length=2]", "tinyrandom", {"plans": 9, "length": 2})]
+        )
+    with pytest.raises(MocppError, match="other model settings"):
+        prepare(Experiment(tmp_path, "sphere", ModelSettings(resolution=64).to_dict(), exp.treatments, 2))
+    meta = json.loads((tmp_path / "experiment.json").read_text())
+    assert meta["reference_point"] == list(REF) and meta["runs"] == 3
+
+
+def test_process_pool(tmp_path: Path) -> None:
+    needs_runner()
+    exp = tiny_experiment(tmp_path)
+    out = run_experiment(exp, processes=2)
+    assert len(out) == 4 and not any(o.error for o in out), [o.error for o in out]
+    _, runs = load_runs(tmp_path)
+    assert {k: len(v) for k, v in runs.items()} == {"tinyrandom[length=2]": 2, "tinyrandom[length=6]": 2}
+    # the pool gives the same runs as one process
+    serial = tmp_path / "serial"
+    run_experiment(tiny_experiment(serial), processes=1)
+    for name, rs in runs.items():
+        for p, r in rs:
+            other = json.loads((serial / "runs" / name / p.name).read_text())
+            assert other["plans"] == r["plans"]
+
+
+def test_dask_local_cluster(tmp_path: Path) -> None:
+    needs_runner()
+    distributed = pytest.importorskip("dask.distributed")
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        out = run_experiment(tiny_experiment(tmp_path), dask_address=cluster.scheduler_address)
+    assert len(out) == 4 and not any(o.error for o in out), [o.error for o in out]
+    assert len(list(tmp_path.glob("runs/*/*.json"))) == 4
+
+
+def test_dask_bad_address_is_a_one_line_error(tmp_path: Path, monkeypatch) -> None:
+    pytest.importorskip("dask.distributed")
+    monkeypatch.setattr("mocpp_app.analysis.experiment.DASK_CONNECT_TIMEOUT", "1s")
+    with pytest.raises(MocppError, match="cannot connect"):
+        run_experiment(tiny_experiment(tmp_path), dask_address="tcp://127.0.0.1:1")
+
+
+# -- report --------------------------------------------------------------------------------------------
+def fake_run(treatment: str, index: int, shift: float, rng) -> dict:
+    """A run file whose front is a noisy line; larger shift = worse energies = smaller hypervolume."""
+    c = np.sort(rng.uniform(0, 1, 8))
+    e = (1 - c) * 80 + shift + rng.uniform(0, 5, 8)
+    plans = [
+        {"id": i, "nondominated": True, "coverage_score": float(c[i]), "energy": float(e[i]), "collisions": 0}
+        for i in range(8)
+    ]
+    history = [
+        {
+            "generation": g,
+            "evaluations": 10 * (g + 1),
+            "front": [[float(a), float(b + 10 * (3 - g))] for a, b in zip(c, e)],
+        }
+        for g in range(4)
+    ]
+    return {
+        "format": "mocpp-run/1",
+        "planner": {"name": "x", "params": {}, "seed": index},
+        "evaluations": 40,
+        "runtime_s": 1.0 + index,
+        "plans": plans,
+        "history": history,
+        "experiment": {"treatment": treatment, "index": index},
+    }
+
+
+def test_report_on_synthetic_runs(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    treatments = [{"name": n, "planner": "x", "params": {}} for n in ("good", "bad")]
+    meta = {"format": "mocpp-experiment/1", "structure": {"name": "fake"}, "reference_point": [1.01, 100.0]}
+    write_json_atomic(tmp_path / "experiment.json", {**meta, "treatments": treatments})
+    for i in range(6):
+        write_json_atomic(tmp_path / "runs/good" / f"{i}.json", fake_run("good", i, 0.0, rng))
+        write_json_atomic(tmp_path / "runs/bad" / f"{i}.json", fake_run("bad", i, 15.0, rng))
+    summary = build_report(tmp_path, compare=["good", "bad"])
+    disk = json.loads((tmp_path / "summary.json").read_text())
+    assert disk["treatments"] == json.loads(json.dumps(summary["treatments"]))
+    good, bad = summary["treatments"]["good"], summary["treatments"]["bad"]
+    for t in (good, bad):
+        assert t["n_runs"] == 6 and t["evaluations_median"] == 40 and t["runtime_median"] == 3.5
+        assert t["hv_ci"][0] <= t["hv_median"] <= t["hv_ci"][1]
+        assert t["hv_median"] == pytest.approx(np.median(t["hv"]))
+    # energy shifted by 15 over coverage 0..1: about 15 less hypervolume
+    assert good["hv_median"] - bad["hv_median"] == pytest.approx(15, abs=3)
+    (pair,) = summary["pairwise"]
+    assert (pair["a"], pair["b"], pair["a12"]) == ("good", "bad", 1.0) and pair["p_value"] < 0.05
+    page = (tmp_path / "report.html").read_text()
+    assert page.count("window.PlotlyConfig") == 1  # plotly.js embedded once
+    for fid in ("fig-hv", "fig-hv-evals", "fig-eaf", "fig-eafdiff", "fig-plans"):
+        assert f'id="{fid}"' in page
+    with pytest.raises(MocppError, match="no finished runs of"):
+        build_report(tmp_path, compare=["good", "nope"])
+
+
+# -- end to end through the command line ----------------------------------------------------------------
+def mocpp(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "mocpp_app", *args], capture_output=True, text=True, timeout=600
+    )
+
+
+@pytest.mark.slow
+def test_cli_experiment_and_report_with_real_planners(tmp_path: Path) -> None:
+    needs_runner()
+    out = tmp_path / "exp"
+    cmd = (
+        "experiment", "--structure", "sphere", "--resolution", "32", "--engine", "raster",
+        "--treatments", "circling,nsga2", "--runs", "2", "--pop-size", "8", "--generations", "2",
+        "--out", str(out),
+    )  # fmt: skip
+    first = mocpp(*cmd)
+    assert first.returncode == 0, first.stderr
+    assert "4/4 runs" in first.stderr and "2 run(s) made" not in first.stdout
+    rep = mocpp("report", str(out))
+    assert rep.returncode == 0, rep.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["treatments"]) == {"circling", "nsga2"}
+    keys = {"n_runs", "hv_median", "hv_ci", "evaluations_median", "runtime_median"}
+    for t in summary["treatments"].values():
+        assert keys <= set(t) and t["n_runs"] == 2
+        assert t["hv_ci"][0] <= t["hv_median"] <= t["hv_ci"][1] and t["hv_median"] > 0
+    assert summary["treatments"]["circling"]["hv"][0] == summary["treatments"]["circling"]["hv"][1]
+    assert summary["treatments"]["nsga2"]["evaluations_median"] <= 8 * 3
+    assert summary["reference_point"] == json.loads((out / "experiment.json").read_text())["reference_point"]
+    assert (out / "report.html").stat().st_size > 1_000_000
+    again = mocpp(*cmd, "--quiet")
+    assert again.returncode == 0 and "0 run(s) made, 4 already there" in again.stdout and not again.stderr
+
+
+def test_cli_bad_input_exits_2(tmp_path: Path) -> None:
+    cases = [
+        ("report", str(tmp_path / "missing")),
+        ("experiment", "--structure", "sphere", "--treatments", "nope", "--out", str(tmp_path / "x")),
+        ("experiment", "--structure", "sphere", "--runs", "0", "--out", str(tmp_path / "x")),
+        (
+            "experiment",
+            "--structure",
+            "sphere",
+            "--treatments",
+            "nsga2",
+            "--set",
+            "nsga2.zzz=1",
+            "--out",
+            "x",
+        ),
+    ]
+    for case in cases:
+        res = mocpp(*case)
+        assert res.returncode == 2, (case, res.stderr)
+        assert res.stderr.strip().startswith("mocpp: error:") and len(res.stderr.strip().splitlines()) == 1
