@@ -1,0 +1,113 @@
+"""A JavaScript bridge forwarding plotly_click events to Python (viser 1.1 never forwards them).
+
+viser renders plotly figures itself and drops their events. We send a small script (through viser's
+internal run-JavaScript message, so viser is pinned) that subscribes to `plotly_click` on every
+`.js-plotly-plot` on the page and writes the clicked point into a GUI text field; that field's
+`on_update` then fires in Python. The field is hidden by the script. Arrow keys (outside inputs)
+are forwarded the same way so the operator can step along the front.
+
+Payload written: ``mocpp-click:<seq>:<json>`` where json is ``{"c": curve, "p": point, "d":
+customdata}`` for a click, or ``{"k": +1 | -1}`` for an arrow key.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from typing import Any
+
+import viser
+from viser import _messages
+
+PREFIX = "mocpp-click:"
+
+_SCRIPT = r"""
+(function () {
+  if (window.__mocppBridge) { return; }
+  window.__mocppBridge = true;
+  var PREFIX = "%(prefix)s";
+  var seq = 0;
+  var setter = Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, "value").set;
+  function bridgeInput() {
+    var inputs = document.querySelectorAll("input");
+    for (var i = 0; i < inputs.length; i++) {
+      if (inputs[i].value.indexOf(PREFIX) === 0) { return inputs[i]; }
+    }
+    return null;
+  }
+  function send(payload) {
+    var input = bridgeInput();
+    if (!input) { return; }
+    seq += 1;
+    setter.call(input, PREFIX + Date.now() + "." + seq + ":" + JSON.stringify(payload));
+    input.dispatchEvent(new Event("input", { bubbles: true }));
+  }
+  window.__mocppSend = send;
+  function hide() {
+    var input = bridgeInput();
+    if (!input) { return; }
+    var node = input;
+    while (node && node.parentElement && !node.querySelector("label")) { node = node.parentElement; }
+    var row = node && node.parentElement ? node.parentElement : node;
+    if (row && row.style.display !== "none") { row.style.display = "none"; }
+  }
+  function bind() {
+    var plots = document.querySelectorAll(".js-plotly-plot");
+    for (var i = 0; i < plots.length; i++) {
+      var el = plots[i];
+      if (el.__mocppBound || typeof el.on !== "function") { continue; }
+      el.__mocppBound = true;
+      el.on("plotly_click", function (ev) {
+        if (!ev || !ev.points || !ev.points.length) { return; }
+        var pt = ev.points[0];
+        send({ c: pt.curveNumber, p: pt.pointNumber, d: pt.customdata === undefined ? null : pt.customdata });
+      });
+    }
+    hide();
+  }
+  document.addEventListener("keydown", function (ev) {
+    var t = ev.target;
+    if (t && (t.tagName === "INPUT" || t.tagName === "TEXTAREA" || t.isContentEditable)) { return; }
+    if (ev.key === "ArrowRight" || ev.key === "ArrowUp") { send({ k: 1 }); }
+    else if (ev.key === "ArrowLeft" || ev.key === "ArrowDown") { send({ k: -1 }); }
+  });
+  setInterval(bind, 250);
+})();
+"""
+
+
+class PlotlyClickBridge:
+    """Install once per server; `on_click(payload)` and `on_key(step)` run in viser's thread pool."""
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        on_click: Callable[[dict[str, Any]], None],
+        on_key: Callable[[int], None] | None = None,
+    ) -> None:
+        self._on_click = on_click
+        self._on_key = on_key
+        self.field = server.gui.add_text("plot-click", initial_value=PREFIX, order=1e9)
+        self.field.on_update(self._handle)
+        # Server-level messages are replayed to every client that connects later, so one send
+        # covers reloads and second browsers.
+        server.gui._websock_interface.queue_message(
+            _messages.RunJavascriptMessage(source=_SCRIPT % {"prefix": PREFIX})
+        )
+
+    def _handle(self, _event: Any) -> None:
+        value = self.field.value
+        if not value.startswith(PREFIX) or value == PREFIX:
+            return
+        _, _, body = value[len(PREFIX) :].partition(":")
+        try:
+            payload = json.loads(body)
+        except json.JSONDecodeError:
+            return
+        if not isinstance(payload, dict):
+            return
+        if "k" in payload:
+            if self._on_key is not None:
+                self._on_key(1 if payload["k"] > 0 else -1)
+            return
+        self._on_click(payload)

@@ -1,0 +1,208 @@
+"""The 3D scene: structure mesh, covered-triangle overlay, candidate grid, bounding box, selected plan.
+
+Nodes are created once per structure and then updated by assigning handle properties (viser sends
+only the changed props), never removed and re-added per selection.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import viser
+
+from mocpp_app.geometry.structure import Structure
+
+NEUTRAL = (185, 188, 196)
+UNCOVERED = (222, 110, 84)
+COVERED = (72, 178, 104)
+GRID = (90, 140, 230)
+PATH = (30, 60, 200)
+COLLIDING = (230, 30, 30)
+HEADING = (250, 170, 20)
+BOX = (120, 120, 120)
+
+
+def box_segments(bounds: np.ndarray) -> np.ndarray:
+    """The 12 edges of an axis-aligned box as (12, 2, 3) line segments."""
+    lo, hi = np.asarray(bounds, dtype=float)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    pairs = [(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1]
+    return np.array([[corners[i], corners[j]] for i, j in pairs])
+
+
+def path_segments(points: np.ndarray) -> np.ndarray:
+    """Consecutive waypoints as (E, 2, 3) segments."""
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    return np.stack([points[:-1], points[1:]], axis=1)
+
+
+def heading_arrows(points: np.ndarray, yaw_deg: np.ndarray, length: float) -> np.ndarray:
+    """One arrow per edge from its midpoint along the horizontal camera's heading: (E, 2, 3)."""
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    mid = 0.5 * (points[:-1] + points[1:])
+    yaw = np.radians(np.asarray(yaw_deg, dtype=float))
+    d = np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=1) * length
+    return np.stack([mid, mid + d], axis=1)
+
+
+class SceneView:
+    """Owns the scene nodes of the workbench; every method is safe to call from any thread."""
+
+    def __init__(self, server: viser.ViserServer) -> None:
+        self.server = server
+        self._lock = threading.Lock()
+        self._structure: Structure | None = None
+        self._mesh = self._overlay = self._grid = self._box = None
+        self._edges = self._waypoints = self._arrows = None
+        self._offset_vertices: np.ndarray | None = None
+        self.rendered_selection: int = 0  # id of the last selection drawn (for tests and latency)
+        server.scene.set_up_direction("+z")
+
+    # -- structure and grid ---------------------------------------------------------------------
+    def set_structure(self, structure: Structure) -> None:
+        """Show a (new) structure: its mesh, an empty covered overlay and its bounding box."""
+        with self._lock:
+            self._structure = structure
+            v = structure.vertices.astype(np.float32)
+            f = structure.faces.astype(np.uint32)
+            normals = np.asarray(structure.mesh.vertex_normals, dtype=np.float32)
+            self._offset_vertices = v + normals * np.float32(1e-3 * max(structure.longest_side, 1e-6))
+            self.server.scene.reset()
+            self._edges = self._waypoints = self._arrows = self._grid = None
+            self._mesh = self.server.scene.add_mesh_simple(
+                "/structure/mesh", v, f, color=NEUTRAL, flat_shading=True, side="double"
+            )
+            self._overlay = self.server.scene.add_mesh_simple(
+                "/structure/covered",
+                self._offset_vertices,
+                f[:1],
+                color=COVERED,
+                flat_shading=True,
+                side="double",
+                visible=False,
+            )
+            self._box = self.server.scene.add_line_segments(
+                "/structure/bbox",
+                box_segments(structure.bounds),
+                BOX,
+                thickness=1.5,
+                thickness_units="screen",
+            )
+
+    def set_grid(self, points: np.ndarray, spacing: float, visible: bool) -> None:
+        with self._lock:
+            pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+            if len(pts) == 0:
+                pts = np.zeros((1, 3), np.float32)
+                visible = False
+            size = float(max(spacing, 1e-3) * 0.08)
+            if self._grid is None:
+                self._grid = self.server.scene.add_point_cloud(
+                    "/grid", pts, GRID, point_size=size, point_shape="circle", visible=visible
+                )
+            else:
+                with self.server.atomic():
+                    self._grid.points = pts
+                    self._grid.colors = np.tile(np.array(GRID, np.uint8), (len(pts), 1))
+                    self._grid.point_size = size
+                    self._grid.visible = visible
+
+    def set_grid_visible(self, visible: bool) -> None:
+        with self._lock:
+            if self._grid is not None:
+                self._grid.visible = visible
+
+    # -- selected plan ------------------------------------------------------------------------------
+    def show_plan(
+        self,
+        points: np.ndarray,
+        yaw_deg: np.ndarray,
+        covered: np.ndarray | None,
+        edge_collides: np.ndarray | None,
+        arrow_length: float,
+        selection_id: int = 0,
+    ) -> None:
+        """Draw a plan's path (edges, waypoints, heading arrows) and colour covered/uncovered faces."""
+        pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        with self._lock:
+            if self._structure is None or self._mesh is None:
+                return
+            with self.server.atomic():
+                self._draw_path(pts, np.asarray(yaw_deg, float), edge_collides, arrow_length)
+                self._draw_coverage(covered)
+            self.server.flush()
+            self.rendered_selection = selection_id
+
+    def clear_plan(self) -> None:
+        with self._lock, self.server.atomic():
+            for h in (self._edges, self._waypoints, self._arrows, self._overlay):
+                if h is not None:
+                    h.visible = False
+            if self._mesh is not None:
+                self._mesh.color = NEUTRAL
+
+    def _draw_path(self, pts: np.ndarray, yaw: np.ndarray, collides, arrow_length: float) -> None:
+        scene = self.server.scene
+        if len(pts) < 2:
+            for h in (self._edges, self._arrows):
+                if h is not None:
+                    h.visible = False
+        else:
+            segs = path_segments(pts).astype(np.float32)
+            colours = np.tile(np.array(PATH, np.uint8), (len(segs), 1))
+            if collides is not None and len(collides) == len(segs):
+                colours[np.asarray(collides, bool)] = COLLIDING
+            seg_colours = np.repeat(colours[:, None, :], 2, axis=1)
+            if self._edges is None:
+                self._edges = scene.add_line_segments(
+                    "/plan/edges", segs, seg_colours, thickness=4.0, thickness_units="screen"
+                )
+            else:
+                self._edges.points = segs
+                self._edges.colors = seg_colours
+                self._edges.visible = True
+            arrows = heading_arrows(pts, yaw, arrow_length).astype(np.float32)
+            r = float(arrow_length)
+            if self._arrows is None:
+                self._arrows = scene.add_arrows(
+                    "/plan/headings",
+                    arrows,
+                    HEADING,
+                    shaft_radius=0.04 * r,
+                    head_radius=0.12 * r,
+                    head_length=0.3 * r,
+                )
+            else:
+                self._arrows.points = arrows
+                self._arrows.colors = np.tile(np.array(HEADING, np.uint8), (len(arrows), 1))
+                self._arrows.visible = True
+        wp_colours = np.tile(np.array((250, 250, 250), np.uint8), (max(len(pts), 1), 1))
+        if len(pts):
+            wp_colours[0] = (40, 200, 40)
+            wp_colours[-1] = (200, 40, 200)
+        wps = pts if len(pts) else np.zeros((1, 3), np.float32)
+        size = float(arrow_length * 0.35)
+        if self._waypoints is None:
+            self._waypoints = scene.add_point_cloud(
+                "/plan/waypoints", wps, wp_colours, point_size=size, point_shape="circle"
+            )
+        else:
+            self._waypoints.points = wps
+            self._waypoints.colors = wp_colours
+            self._waypoints.point_size = size
+        self._waypoints.visible = bool(len(pts))
+
+    def _draw_coverage(self, covered: np.ndarray | None) -> None:
+        assert self._structure is not None and self._mesh is not None and self._overlay is not None
+        if covered is None:
+            self._mesh.color = NEUTRAL
+            self._overlay.visible = False
+            return
+        mask = np.asarray(covered, bool)
+        self._mesh.color = UNCOVERED
+        if mask.any():
+            self._overlay.faces = self._structure.faces[mask].astype(np.uint32)
+            self._overlay.visible = True
+        else:
+            self._overlay.visible = False
