@@ -111,6 +111,7 @@ class Progress:
     hypervolume: float
     fraction: float | None = None  # 0..1 of the termination budget, when known
     message: str = ""
+    plans: tuple[PlanRecord, ...] = ()  # the front's plans, when known (partial run files, workbench)
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -1,0 +1,87 @@
+"""`mocpp bench plan`: one full paper-parameter seeded NSGA-II run, with its cost and quality figures.
+
+Prints wall time, real evaluations, distinct edges computed, edge-cache hit rate, edges per second,
+the final hypervolume and the circling front's hypervolume at the same reference point (and their
+ratio), plus the best energy among plans with (near-)complete coverage.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from mocpp_app.commands.common import add_settings_options, add_structure_option, problem_from_args
+
+
+def register(bsub) -> None:
+    p = bsub.add_parser("plan", help="full seeded NSGA-II at paper parameters: time, evaluations, edges, HV")
+    add_structure_option(p)
+    p.add_argument("--planner", default="nsga2", choices=("nsga2", "moead"), help="evolutionary planner")
+    p.add_argument("--generations", type=int, default=400, help="generations (nsga2; default 400)")
+    p.add_argument("--evaluations", type=int, default=3000, help="real evaluations (moead; default 3000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-seeded", dest="seeded", action="store_false", help="unseeded run")
+    p.add_argument("--out", help="also write the run file here")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_settings_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from mocpp_app.analysis.hypervolume import hypervolume, reference_point
+    from mocpp_app.commands.progress import PlanProgressBar
+    from mocpp_app.planners.base import Termination
+    from mocpp_app.planners.runner import execute
+    from mocpp_app.runs import write_json_atomic
+
+    with problem_from_args(args) as problem:
+        t0 = time.perf_counter()
+        ref = reference_point(problem)
+        t_ref = time.perf_counter() - t0
+        if args.planner == "nsga2":
+            params = {"generations": args.generations, "seeded": args.seeded}
+            term = Termination(max_generations=args.generations)
+        else:
+            params = {"evaluations": args.evaluations, "seeded": args.seeded}
+            term = Termination(max_evaluations=args.evaluations)
+        t1 = time.perf_counter()
+        with PlanProgressBar(f"bench {args.planner} {problem.structure.name}", args.quiet) as bar:
+            result, doc = execute(problem, args.planner, params, args.seed, term, bar)
+        wall = time.perf_counter() - t1
+        edges = problem.visibility.edges_computed
+        hits, misses = problem.cache.hits, problem.cache.misses
+        vis_s = problem.visibility.seconds
+        # The circling front at the same reference point (its edges are cached by the seeding).
+        _, circ_doc = execute(problem, "circling", {}, 0, Termination())
+        circ = np.array([[p["coverage_score"], p["energy"]] for p in circ_doc["plans"]]).reshape(-1, 2)
+        hv_circ = hypervolume(circ, ref)
+        if args.out:
+            write_json_atomic(args.out, doc)
+    obj = result.objectives()
+    complete = obj[obj[:, 0] <= 0.005]
+    best = float(complete[:, 1].min()) if len(complete) else float("nan")
+    circ_complete = circ[circ[:, 0] <= 0.005]
+    best_circ = float(circ_complete[:, 1].min()) if len(circ_complete) else float("nan")
+    lines = [
+        f"structure {problem.structure.name} grid {problem.grid.count}",
+        f"model resolution {problem.settings.resolution} engine {problem.visibility.engine_name}",
+        f"workers {problem.visibility.workers}",
+        f"planner {args.planner} seeded {args.seeded} seed {args.seed}"
+        f" generations {result.extra.get('generations', '-')}",
+        f"wall_s {wall:.1f}",
+        f"reference_point_s {t_ref:.2f}",
+        f"real_evaluations {result.evaluations}",
+        f"distinct_edges_computed {edges}",
+        f"cache_hit_rate {hits / max(hits + misses, 1):.3f} (hits {hits}, misses {misses})",
+        f"edges_per_s {edges / max(vis_s, 1e-9):.2f}"
+        f" (coverage time {vis_s:.1f} s, {vis_s / max(wall, 1e-9):.0%} of wall)",
+        f"reference_point {ref[0]:.2f} {ref[1]:.3f}",
+        f"hypervolume {doc['hypervolume']:.4f}",
+        f"circling_hypervolume {hv_circ:.4f}",
+        f"hypervolume_ratio {doc['hypervolume'] / hv_circ if hv_circ else float('nan'):.4f}",
+        f"best_energy_coverage_score_le_0.005 {best:.2f} (circling {best_circ:.2f})",
+    ]
+    sys.stdout.write("\n".join(lines) + "\n")
+    return 0

@@ -1,0 +1,201 @@
+"""NSGA-II (DEAP) over variable-length lists of waypoint IDs, optionally seeded with circling sweeps.
+
+Per generation: dominance/crowding tournament (as deap.tools.selTournamentDCD, but drawing from the
+run's own Random), messy one-point crossover and insert/delete mutation from `operators`, one batched
+`evaluate_many` for the changed offspring only (unchanged clones keep their fitness, so a run costs
+about 3000 real evaluations, not 16000), and NSGA-II survival over parents + offspring.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from typing import Any
+
+from deap import base, creator, tools
+
+from mocpp_app.errors import MocppError
+from mocpp_app.planners import operators as ops
+from mocpp_app.planners.base import Param, Planner, PlannerResult, ProgressCallback, Termination
+
+# Module-level creator classes, so worker processes can unpickle individuals.
+if not hasattr(creator, "MocppFitness"):
+    creator.create("MocppFitness", base.Fitness, weights=(-1.0, -1.0))
+if not hasattr(creator, "MocppPlan"):
+    creator.create("MocppPlan", list, fitness=creator.MocppFitness, record=None)
+
+COMMON_PARAMS = (
+    Param("pop_size", 40, "population size (NSGA-II: a multiple of 4)", 4, 1000),
+    Param("p_mutation", 0.1, "probability an individual is mutated (insert or delete)", 0.0, 1.0),
+    Param("p_crossover", 0.1, "probability a pair is recombined (messy one-point)", 0.0, 1.0),
+    Param("seeded", True, "seed the initial population from the circling sweeps"),
+    Param("p_seeded", 0.35, "probability an initial individual is a circling plan", 0.0, 1.0),
+    Param("energy_cap", True, "plans costing more than the densest circling plan get coverage 1.0"),
+)
+
+
+def _dominates(a, b) -> bool:
+    return a.fitness.dominates(b.fitness)
+
+
+def sel_tournament_dcd(rng: random.Random, individuals: list, k: int) -> list:
+    """deap.tools.selTournamentDCD with an explicit Random: binary tournaments on Pareto dominance,
+    ties broken by crowding distance, then at random. Needs `crowding_dist` set (run selNSGA2 first)."""
+    if k > len(individuals) or k % 4 != 0:
+        raise MocppError("selTournamentDCD needs k <= population size and k a multiple of 4")
+
+    def tourn(a, b):
+        if _dominates(a, b):
+            return a
+        if _dominates(b, a):
+            return b
+        if a.fitness.crowding_dist < b.fitness.crowding_dist:
+            return b
+        if a.fitness.crowding_dist > b.fitness.crowding_dist:
+            return a
+        return a if rng.random() <= 0.5 else b
+
+    first = rng.sample(individuals, len(individuals))
+    second = rng.sample(individuals, len(individuals))
+    chosen = []
+    for i in range(0, k, 4):
+        chosen.append(tourn(first[i], first[i + 1]))
+        chosen.append(tourn(first[i + 2], first[i + 3]))
+        chosen.append(tourn(second[i], second[i + 1]))
+        chosen.append(tourn(second[i + 2], second[i + 3]))
+    return chosen
+
+
+class Nsga2Planner(Planner):
+    """NSGA-II with DEAP: pop 40, 400 generations, p_cx 0.1, p_mut 0.1, seeding p 0.35 (reference)."""
+
+    name = "nsga2"
+    label = "NSGA-II (DEAP)"
+    params = (
+        COMMON_PARAMS[0],
+        Param("generations", 400, "generations to run", 0, 100000),
+        *COMMON_PARAMS[1:],
+    )
+    progress_properties = ("generation", "evaluations", "hypervolume", "front")
+
+    def solve(
+        self,
+        problem,
+        params: dict[str, Any],
+        seed: int,
+        termination: Termination,
+        callback: ProgressCallback | None = None,
+    ) -> PlannerResult:
+        """Evolve until the generations param or `termination` stops it; partial result on cancel."""
+        from mocpp_app.analysis.hypervolume import reference_point
+        from mocpp_app.planners.circling import circling_plans, plan_energies
+
+        params = self.resolve_params(params)
+        n = int(params["pop_size"])
+        if n % 4:
+            raise MocppError(f"nsga2 needs pop_size a multiple of 4 (selTournamentDCD), got {n}")
+        stop = ops.limited(termination, generations=int(params["generations"]))
+        rng = random.Random(seed)
+        started = time.monotonic()
+        n_ids = problem.grid.count
+        pool = circling_plans(problem)
+        ref = reference_point(problem)
+        cap = float(plan_energies(problem, pool[:1])[0]) if params["energy_cap"] and pool else None
+        p_seed = float(params["p_seeded"]) if params["seeded"] else 0.0
+        genomes, n_seeded = ops.initial_genomes(rng, n, n_ids, pool, p_seed)
+
+        archive = ops.FrontArchive()
+        history = []
+        evaluations = 0
+
+        def evaluate(inds: list) -> bool:
+            """Score inds with one batched call; False if cancelled while it ran (workers stopped)."""
+            nonlocal evaluations
+            if not inds:
+                return True
+            try:
+                evs = problem.evaluate_many([list(i) for i in inds])
+            except Exception:
+                if stop.cancel.is_set():
+                    return False
+                raise
+            evaluations += len(inds)
+            for ind, ev in zip(inds, evs):
+                ind.fitness.values = ops.objectives(ev, cap)
+                ind.record = ops.plan_record(problem, ind, ev)
+            archive.add([list(i) for i in inds], [i.record for i in inds])
+            return True
+
+        def finish(pop: list, generation: int, cancelled: bool) -> PlannerResult:
+            plans = ops.merge_plans([(list(i), i.record) for i in pop if i.record is not None], archive)
+            extra = {
+                "generations": generation,
+                "seeded_initial": n_seeded,
+                "energy_cap": cap,
+                "population": len(pop),
+                "front_plans_outside_population": len(plans) - len({tuple(i) for i in pop}),
+            }
+            return PlannerResult(
+                self.name,
+                params,
+                seed,
+                plans,
+                history,
+                evaluations,
+                time.monotonic() - started,
+                cancelled,
+                extra,
+            )
+
+        def report(pop: list, generation: int) -> None:
+            prog = ops.progress(
+                generation,
+                evaluations,
+                started,
+                [i.record for i in pop],
+                archive,
+                ref,
+                stop,
+                f"generation {generation}",
+            )
+            history.append(prog)
+            if callback is not None:
+                callback(prog)
+
+        pop = [creator.MocppPlan(g) for g in genomes]
+        if stop.cancel.is_set() or not evaluate(pop):
+            return finish([], 0, True)
+        pop = tools.selNSGA2(pop, n)  # assigns crowding distances for the first tournament
+        generation = 0
+        report(pop, generation)
+        while not stop.should_stop(generation, evaluations):
+            offspring = [self._clone(i) for i in sel_tournament_dcd(rng, pop, n)]
+            parents = [list(i) for i in offspring]
+            for i in range(0, n - 1, 2):
+                if rng.random() < params["p_crossover"]:
+                    a, b = ops.messy_crossover(rng, offspring[i], offspring[i + 1])
+                    offspring[i][:], offspring[i + 1][:] = a, b
+            for ind in offspring:
+                if rng.random() < params["p_mutation"]:
+                    ind[:] = ops.mutate(rng, ind, n_ids)
+            changed = []
+            for ind, parent in zip(offspring, parents):
+                ind[:] = ops.repair(rng, ind, n_ids)
+                if list(ind) != parent:  # unchanged clones keep their fitness: not re-evaluated
+                    del ind.fitness.values
+                    ind.record = None
+                    changed.append(ind)
+            if not evaluate(changed):
+                return finish(pop, generation, True)
+            pop = tools.selNSGA2(pop + offspring, n)  # also sets crowding within each front
+            generation += 1
+            report(pop, generation)
+        return finish(pop, generation, stop.cancel.is_set())
+
+    @staticmethod
+    def _clone(ind):
+        child = creator.MocppPlan(list(ind))
+        child.fitness.values = ind.fitness.values
+        child.fitness.crowding_dist = getattr(ind.fitness, "crowding_dist", 0.0)
+        child.record = ind.record
+        return child

@@ -1,0 +1,186 @@
+"""Genome operators and bookkeeping shared by the evolutionary planners (NSGA-II and MOEA/D).
+
+A genome is a list of waypoint IDs. Every operator takes an explicit `random.Random`, so a run is
+reproducible from its seed and never touches global random state.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import moocore
+import numpy as np
+
+from mocpp_app.planners.base import PlanRecord, Progress, Termination
+
+MIN_LENGTH = 2
+MAX_RANDOM_LENGTH = 15
+
+
+def random_plan(
+    rng: random.Random, n_ids: int, low: int = MIN_LENGTH, high: int = MAX_RANDOM_LENGTH
+) -> list[int]:
+    """A random genome: length uniform in [low, high], IDs uniform in 0..n_ids-1, repaired."""
+    plan = [rng.randrange(n_ids) for _ in range(rng.randint(low, high))]
+    return repair(rng, plan, n_ids)
+
+
+def messy_crossover(rng: random.Random, a: Sequence[int], b: Sequence[int]) -> tuple[list[int], list[int]]:
+    """Messy one-point crossover with a separate cut per parent, cuts in 1..len so that no child is
+    ever empty (DEAP's cxMessyOnePoint may cut at 0): a[:i] + b[j:] and b[:j] + a[i:]."""
+    i = rng.randint(1, len(a))
+    j = rng.randint(1, len(b))
+    return list(a[:i]) + list(b[j:]), list(b[:j]) + list(a[i:])
+
+
+def mutate(rng: random.Random, plan: Sequence[int], n_ids: int) -> list[int]:
+    """50/50: insert a random ID at a random position, or delete a random waypoint (only if len > 2)."""
+    out = list(plan)
+    if rng.random() < 0.5:
+        out.insert(rng.randint(0, len(out)), rng.randrange(n_ids))
+    elif len(out) > MIN_LENGTH:
+        del out[rng.randrange(len(out))]
+    return out
+
+
+def dedupe(plan: Sequence[int]) -> list[int]:
+    """Consecutive duplicate IDs removed (a zero-length edge means nothing)."""
+    out: list[int] = []
+    for v in plan:
+        if not out or v != out[-1]:
+            out.append(int(v))
+    return out
+
+
+def repair(rng: random.Random, plan: Sequence[int], n_ids: int) -> list[int]:
+    """Consecutive duplicates removed, then random IDs appended until the plan has two waypoints."""
+    out = dedupe(plan)
+    while len(out) < MIN_LENGTH:
+        v = rng.randrange(n_ids)
+        if not out or v != out[-1]:
+            out.append(v)
+    return out
+
+
+def objectives(ev, energy_cap: float | None) -> tuple[float, float]:
+    """Selection objectives of an Evaluation; with a cap (the reference code's rule), a plan costing
+    more than the densest circling plan gets the worst coverage score, 1.0. Reported scores stay true."""
+    coverage = ev.coverage_score
+    if energy_cap is not None and ev.energy > energy_cap:
+        coverage = 1.0
+    return (float(coverage), float(ev.energy))
+
+
+def plan_record(problem, genome: Sequence[int], ev) -> PlanRecord:
+    """The PlanRecord of an evaluated genome (its true scores)."""
+    pts, ids = problem.positions(list(genome))
+    return PlanRecord(pts, tuple(int(i) for i in ids), ev.coverage_score, ev.energy, ev.collisions)
+
+
+def initial_genomes(
+    rng: random.Random, n: int, n_ids: int, pool: list[list[int]], p_seeded: float
+) -> tuple[list[list[int]], int]:
+    """n genomes: each, with probability p_seeded, a copy of a pool plan (drawn with replacement),
+    else random. Returns the genomes and how many were seeded."""
+    out, seeded = [], 0
+    for _ in range(n):
+        if pool and rng.random() < p_seeded:
+            out.append(list(pool[rng.randrange(len(pool))]))
+            seeded += 1
+        else:
+            out.append(random_plan(rng, n_ids))
+    return out, seeded
+
+
+@dataclass
+class FrontArchive:
+    """Non-dominated plans found so far (by true objectives), each genome kept once."""
+
+    records: list[PlanRecord] = field(default_factory=list)
+    genomes: list[tuple[int, ...]] = field(default_factory=list)
+
+    def add(self, genomes: Sequence[Sequence[int]], records: Sequence[PlanRecord]) -> None:
+        known = set(self.genomes)
+        cand_g = list(self.genomes)
+        cand_r = list(self.records)
+        for g, r in zip(genomes, records):
+            key = tuple(int(v) for v in g)
+            if key not in known:
+                known.add(key)
+                cand_g.append(key)
+                cand_r.append(r)
+        if not cand_r:
+            return
+        obj = np.array([r.objectives for r in cand_r], dtype=float)
+        keep = np.asarray(moocore.is_nondominated(obj, keep_weakly=False), dtype=bool)
+        self.genomes = [g for g, k in zip(cand_g, keep) if k]
+        self.records = [r for r, k in zip(cand_r, keep) if k]
+
+    def front(self) -> np.ndarray:
+        return np.array([r.objectives for r in self.records], dtype=float).reshape(-1, 2)
+
+
+def progress(
+    generation: int,
+    evaluations: int,
+    started: float,
+    population: Sequence[PlanRecord],
+    archive: FrontArchive,
+    ref: tuple[float, float],
+    termination: Termination,
+    message: str = "",
+) -> Progress:
+    """One generation's Progress: population scores, the archive's front and its hypervolume."""
+    from mocpp_app.analysis.hypervolume import hypervolume
+
+    front = archive.front()
+    return Progress(
+        generation=generation,
+        evaluations=evaluations,
+        elapsed_s=time.monotonic() - started,
+        population=np.array([r.objectives for r in population], dtype=float).reshape(-1, 2),
+        front=front,
+        hypervolume=hypervolume(front, ref),
+        fraction=termination.fraction(generation, evaluations),
+        message=message,
+        plans=tuple(archive.records),
+    )
+
+
+def merge_plans(
+    population: Sequence[tuple[Sequence[int], PlanRecord]], archive: FrontArchive
+) -> list[PlanRecord]:
+    """The plans a run returns: the final population, plus front plans it lost (each genome once)."""
+    out, seen = [], set()
+    for g, r in population:
+        key = tuple(int(v) for v in g)
+        if key not in seen:
+            seen.add(key)
+            out.append(r)
+    for g, r in zip(archive.genomes, archive.records):
+        if g not in seen:
+            seen.add(g)
+            out.append(r)
+    return out
+
+
+def limited(
+    termination: Termination, generations: int | None = None, evaluations: int | None = None
+) -> Termination:
+    """A Termination with the planner's own generation/evaluation params as extra limits (the tighter
+    wins), sharing the caller's cancel event and start time."""
+
+    def tight(a: int | None, b: int | None) -> int | None:
+        vals = [v for v in (a, b) if v is not None]
+        return min(vals) if vals else None
+
+    return Termination(
+        max_generations=tight(termination.max_generations, generations),
+        max_evaluations=tight(termination.max_evaluations, evaluations),
+        max_seconds=termination.max_seconds,
+        cancel=termination.cancel,
+        started=termination.started,
+    )

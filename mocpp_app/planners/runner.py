@@ -1,0 +1,84 @@
+"""One entry point for running any planner: the CLI, the workbench and the experiments call `execute`.
+
+It resolves the planner, runs it with the caller's termination (and cancel event), scores the result
+against the structure's fixed hypervolume reference point, builds the mocpp-run/1 document and,
+given a session, keeps `sessions/<id>/run.json` rewritten atomically while the run goes on.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from mocpp_app.planners import get_planner
+from mocpp_app.planners.base import PlannerResult, Progress, ProgressCallback, Termination
+from mocpp_app.runs import SessionStore, now_iso, run_to_dict
+
+SESSION_WRITE_INTERVAL_S = 2.0
+
+
+def _partial_result(name: str, params: dict[str, Any], seed: int, history: list[Progress]) -> PlannerResult:
+    """A PlannerResult standing for a run in progress: the latest front's plans and the history."""
+    last = history[-1]
+    return PlannerResult(
+        planner=name,
+        params=params,
+        seed=seed,
+        plans=list(last.plans),
+        history=list(history),
+        evaluations=last.evaluations,
+        runtime_s=last.elapsed_s,
+        cancelled=False,
+        extra={"running": True, "generation": last.generation},
+    )
+
+
+def result_hypervolume(problem, result: PlannerResult) -> tuple[tuple[float, float], float]:
+    """(reference point, hypervolume of the result's front) at the structure's fixed reference point."""
+    from mocpp_app.analysis.hypervolume import hypervolume, reference_point
+
+    ref = reference_point(problem)
+    obj = result.objectives()
+    return ref, hypervolume(obj[result.nondominated()] if len(obj) else obj, ref)
+
+
+def execute(
+    problem,
+    planner_name: str,
+    params: dict[str, Any] | None,
+    seed: int,
+    termination: Termination,
+    callback: ProgressCallback | None = None,
+    session: tuple[SessionStore, str] | None = None,
+) -> tuple[PlannerResult, dict[str, Any]]:
+    """Run a planner to completion (or cancellation); return its result and its run-file dict.
+
+    With `session=(store, id)` the session's run.json holds the partial front at most every ~2 s
+    and the complete run at the end (always a valid mocpp-run/1 document).
+    """
+    from mocpp_app.analysis.hypervolume import reference_point
+
+    cls = get_planner(planner_name)
+    resolved = cls.resolve_params(params)
+    created = now_iso()
+    ref = reference_point(problem)  # computed before the run, so progress hypervolumes share it
+    history: list[Progress] = []
+    last_write = [0.0]
+
+    def on_progress(progress: Progress) -> None:
+        history.append(progress)
+        if callback is not None:
+            callback(progress)
+        if session is not None and time.monotonic() - last_write[0] >= SESSION_WRITE_INTERVAL_S:
+            partial = _partial_result(planner_name, resolved, seed, history)
+            store, sid = session
+            store.save(sid, run_to_dict(problem, partial, ref, progress.hypervolume, created))
+            last_write[0] = time.monotonic()
+
+    result = cls().solve(problem, resolved, seed, termination, on_progress)
+    ref, hv = result_hypervolume(problem, result)
+    run = run_to_dict(problem, result, ref, hv, created)
+    if session is not None:
+        store, sid = session
+        store.save(sid, run)
+    return result, run
