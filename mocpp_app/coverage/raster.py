@@ -149,8 +149,7 @@ class RasterEngine:
 
         ctx = self.ctx
         self._bits.clear()
-        ctx.enable(moderngl.DEPTH_TEST)
-        ctx.disable(moderngl.CULL_FACE)
+        ctx.enable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
         for group in views:
             cam = group.camera
             ids, fbo = self._target(cam.resolution)
@@ -165,9 +164,16 @@ class RasterEngine:
                 fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
                 mvp = proj @ look_at(group.eyes[k], group.forward[k], group.up[k])
                 self._prog["mvp"].write(mvp.T.astype("f4").tobytes())
-                for start, count in self._runs(chunks):
-                    self._prog["id_offset"].value = int(start)
-                    self._vao.render(moderngl.TRIANGLES, vertices=3 * int(count), first=3 * int(start))
+                runs = self._runs(chunks)
+                # Front faces first, then back faces pushed a hair behind: where a front and a back
+                # face meet at the same depth (a silhouette edge) the front face wins, as in ray casting.
+                for side, offset in (("back", (0.0, 0.0)), ("front", (1.0, 4.0))):
+                    ctx.cull_face = side
+                    ctx.polygon_offset = offset
+                    for start, count in runs:
+                        self._prog["id_offset"].value = int(start)
+                        self._vao.render(moderngl.TRIANGLES, vertices=3 * int(count), first=3 * int(start))
+                ctx.polygon_offset = (0.0, 0.0)
                 ids.bind_to_image(0, read=True, write=False)
                 self._bits.bind_to_storage_buffer(1)
                 self._mark.run(groups_x, groups_y, 1)
