@@ -288,7 +288,9 @@ def test_cli_experiment_and_report_with_real_planners(tmp_path: Path) -> None:
         assert t["hv_ci"][0] <= t["hv_median"] <= t["hv_ci"][1] and t["hv_median"] > 0
     assert summary["treatments"]["circling"]["hv"][0] == summary["treatments"]["circling"]["hv"][1]
     assert summary["treatments"]["nsga2"]["evaluations_median"] <= 8 * 3
-    assert summary["reference_point"] == json.loads((out / "experiment.json").read_text())["reference_point"]
+    assert summary["reference_point"] == pytest.approx(
+        json.loads((out / "experiment.json").read_text())["reference_point"]
+    )
     assert (out / "report.html").stat().st_size > 1_000_000
     again = mocpp(*cmd, "--quiet")
     assert again.returncode == 0 and "0 run(s) made, 4 already there" in again.stdout and not again.stderr

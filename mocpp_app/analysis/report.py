@@ -358,7 +358,7 @@ def figures(ref: np.ndarray, treatments: list[TreatmentData], compare) -> list[t
                         fillcolor=color,
                         line={"width": 0},
                         hoverinfo="skip",
-                        name=f"{bins[k]:.1f}-{bins[k + 1]:.1f}",
+                        name=f"{(a if side == 1 else b).name} by {bins[k]:.1f}-{bins[k + 1]:.1f}",
                         legendgroup=f"d{side}{k}",
                         showlegend=True,
                     ),
