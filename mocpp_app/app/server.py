@@ -324,8 +324,13 @@ class Workbench:
         with self.state.lock:
             sel = self.state.selection
             entry = self.state.runs.get(sel.run_key) if sel else self.state.latest_run()
-            front = entry.front_plans() if entry else []
-            ids = [int(p["id"]) for p in front]
+            live = entry.live if entry is not None and entry.active else ()
+            if live:
+                ids = sorted(range(len(live)), key=lambda i: live[i].objectives[::-1])
+            else:
+                ids = [int(p["id"]) for p in (entry.front_plans() if entry else [])]
+            if sel is not None and sel.live != bool(live):
+                ids = []  # the selection is from the other list (run just finished / still running)
         n = max(len(ids), 2)
         if self.step_slider.max != n - 1:
             self.step_slider.max = n - 1
@@ -421,13 +426,13 @@ class Workbench:
     # -- export -------------------------------------------------------------------------------------------
     def _on_export_plan(self, event: Any) -> None:
         client = event.client
-        try:
+
+        def job() -> None:
             name, doc = self.state.export_plan()
-        except MocppError as exc:
-            self._show_error(str(exc))
-            return
-        if client is not None:
-            client.send_file_download(name, json.dumps(doc, indent=1).encode())
+            if client is not None:
+                client.send_file_download(name, json.dumps(doc, indent=1).encode())
+
+        self.executor.submit(self._guarded, job)
 
     def _on_export_run(self, event: Any) -> None:
         client = event.client

@@ -29,7 +29,7 @@ from mocpp_app.geometry.structure import Structure
 from mocpp_app.planners import get_planner, load_planners
 from mocpp_app.planners.base import Progress, Termination
 from mocpp_app.problem import InspectionProblem
-from mocpp_app.runs import SessionStore, plan_file, run_to_dict
+from mocpp_app.runs import SessionStore, plan_file, plan_to_dict, run_to_dict
 from mocpp_app.settings import ModelSettings
 
 PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2")
@@ -88,6 +88,7 @@ class RunEntry:
     population: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     updates: int = 0
     run: dict[str, Any] | None = None  # latest run file content (plans)
+    live: tuple = ()  # PlanRecords of the latest streamed front (Progress.plans), while running
     error: str = ""
 
     @property
@@ -116,6 +117,7 @@ class Selection:
     edge_collides: np.ndarray | None = None
     rendered: bool = False
     message: str = ""
+    live: bool = False  # taken from a running run's streamed front (plan_id = index in that front)
 
 
 class WorkbenchState:
@@ -319,6 +321,7 @@ class WorkbenchState:
             entry.elapsed_s = float(progress.elapsed_s)
             entry.front = np.asarray(progress.front, float).reshape(-1, 2).copy()
             entry.population = np.asarray(progress.population, float).reshape(-1, 2).copy()
+            entry.live = tuple(getattr(progress, "plans", ()) or ())
             frac = progress.fraction
             if frac is None:
                 gens = entry.params.get("generations")
@@ -428,6 +431,9 @@ class WorkbenchState:
             entry = self.runs.get(run_key)
             if entry is None:
                 raise MocppError(f"no run {run_key!r}")
+            live = entry.live if entry.active else ()
+        if live:
+            return self._select_live(entry, live, objectives)
         self.refresh_from_session(entry)
         with self.lock:
             plans = entry.plans()
@@ -439,6 +445,19 @@ class WorkbenchState:
             best = plans[int(np.argmin(d))]
         return self.select(run_key, int(best["id"]))
 
+    def _select_live(self, entry: RunEntry, live: tuple, objectives: tuple[float, float]) -> Selection:
+        """Select from the front a running planner streamed (its plans have no run-file ids yet)."""
+        obj = np.array([r.objectives for r in live], float).reshape(-1, 2)
+        scale = np.maximum(np.ptp(obj, axis=0), 1e-9)
+        index = int(np.argmin(np.linalg.norm((obj - np.asarray(objectives, float)) / scale, axis=1)))
+        problem = entry.problem
+        plan = plan_to_dict(problem, live[index], index, True)
+        with self.lock:
+            self._selection_seq += 1
+            self.selection = Selection(self._selection_seq, entry.key, index, plan, live=True)
+            self.version += 1
+            return self.selection
+
     def step(self, delta: int) -> Selection | None:
         """Move the selection along its run's front (by energy); start at the latest run's front."""
         with self.lock:
@@ -446,6 +465,20 @@ class WorkbenchState:
             entry = self.runs.get(sel.run_key) if sel else self.latest_run()
         if entry is None:
             return None
+        live = entry.live if entry.active else ()
+        if live:
+            order = sorted(range(len(live)), key=lambda i: live[i].objectives[::-1])
+            at = (
+                order.index(sel.plan_id)
+                if sel and sel.live and sel.run_key == entry.key and sel.plan_id in order
+                else None
+            )
+            k = (
+                (0 if delta >= 0 else len(order) - 1)
+                if at is None
+                else max(0, min(len(order) - 1, at + delta))
+            )
+            return self._select_live(entry, live, live[order[k]].objectives)
         front = entry.front_plans()
         if not front:
             self.refresh_from_session(entry)
@@ -466,6 +499,11 @@ class WorkbenchState:
             entry = self.runs.get(sel.run_key) if sel else self.latest_run()
         if entry is None:
             return None
+        live = entry.live if entry.active else ()
+        if live:
+            order = sorted(range(len(live)), key=lambda i: live[i].objectives[::-1])
+            k = order[max(0, min(len(order) - 1, int(index)))]
+            return self._select_live(entry, live, live[k].objectives)
         front = entry.front_plans()
         if not front:
             return None
@@ -510,16 +548,27 @@ class WorkbenchState:
 
     # -- export ----------------------------------------------------------------------------------------
     def export_plan(self) -> tuple[str, dict[str, Any]]:
-        """The selected plan as a mocpp-plan/1 document, and a file name for it."""
+        """The selected plan as a mocpp-plan/1 document, and a file name for it (may evaluate: slow)."""
         with self.lock:
             sel = self.selection
             if sel is None:
                 raise MocppError("select a plan first")
+        if sel.evaluation is None:
+            self.evaluate_selection(sel)
+        with self.lock:
             entry = self.runs[sel.run_key]
             run = entry.run or {}
+            if "structure" not in run and entry.problem is not None:
+                run = entry.problem.describe()
             if "structure" not in run:
                 raise MocppError("this run has not written its run file yet")
-            doc = plan_file(run, sel.plan, entry.planner)
+            plan = dict(sel.plan)
+            if sel.evaluation is not None:
+                # Scores of exactly the waypoints written (the run file rounds positions to 0.1 mm),
+                # so `mocpp evaluate` on the exported file reproduces them.
+                for k in ("coverage_score", "energy", "collisions"):
+                    plan[k] = sel.evaluation[k]
+            doc = plan_file(run, plan, entry.planner)
             return f"{entry.key}-plan{sel.plan_id}.json", copy.deepcopy(doc)
 
     def export_run(self) -> tuple[str, dict[str, Any]]:
