@@ -105,7 +105,8 @@ class RasterEngine:
         self.n_faces = len(faces)
         tri = np.asarray(vertices, dtype=np.float64)[faces]
         centroids = tri.mean(axis=1)
-        size = chunk_size or max(float(np.ptp(vertices, axis=0).max()) / 16.0, 1.0)
+        # 2.5 m chunks (a quarter of the default far plane): a view draws only those near its frustum.
+        size = chunk_size or max(2.5, float(np.ptp(vertices, axis=0).max()) / 64.0)
         self.order, starts = spatial_chunks(centroids, size)
         ends = np.r_[starts[1:], len(faces)]
         self.chunk_start, self.chunk_count = starts, ends - starts
