@@ -232,8 +232,10 @@ def adopt_problem(job: Job, problem) -> None:
         _PROBLEMS[key + (threading.get_ident(),)] = problem
 
 
-def run_job(job: Job) -> dict[str, Any]:
-    """Execute one run and return its run file (top-level so process pools and Dask can call it)."""
+def run_job(job: Job, callback=None) -> dict[str, Any]:
+    """Execute one run and return its run file (top-level so process pools and Dask can call it).
+
+    `callback` gets the planner's per-generation Progress (in-process runs only)."""
     from mocpp_app.planners.base import Termination
     from mocpp_app.planners.runner import execute
 
@@ -241,7 +243,7 @@ def run_job(job: Job) -> dict[str, Any]:
         importlib.import_module(job.planner_module)
     problem = _problem_for(job)
     termination = Termination(**job.termination)
-    _, run = execute(problem, job.planner, dict(job.params), job.seed, termination)
+    _, run = execute(problem, job.planner, dict(job.params), job.seed, termination, callback)
     run["experiment"] = {"treatment": job.treatment, "index": job.index}
     return run
 
@@ -413,12 +415,14 @@ def run_experiment(
     inner_workers: int | None = None,
     progress: ProgressFn | None = None,
     problem=None,
+    run_progress: Callable[[Job], Any] | None = None,
 ) -> list[RunOutcome]:
     """Run every missing run of `exp`; returns one outcome per run (skipped ones included).
 
     processes == 1 runs in this process (coverage with `inner_workers` processes; `problem`, if
     given, is reused); more use a spawn process pool of that size with one coverage worker per run;
     `dask_address` sends the runs to that cluster instead. Files are written here, as runs finish.
+    `run_progress(job)` may return a per-generation callback for in-process runs (a progress bar).
     """
     parallel = dask_address is not None or processes > 1
     workers = 1 if parallel else max(1, inner_workers or 1)
@@ -451,7 +455,7 @@ def run_experiment(
             adopt_problem(todo[0], problem)
         for job in todo:
             try:
-                run = run_job(job)
+                run = run_job(job, run_progress(job) if run_progress else None)
             except MocppError as exc:
                 finish(job, None, str(exc))
             else:

@@ -118,9 +118,21 @@ def run(args) -> int:
     note(args, f"reference point ({exp.reference_point[0]:.4g}, {exp.reference_point[1]:.4g})")
 
     t0 = time.monotonic()
-    state = {"ran": 0, "skipped": 0, "failed": 0}
+    state: dict = {"ran": 0, "skipped": 0, "failed": 0, "bar": None}
+
+    def run_progress(job):
+        """A bar for the run going on in this process (serial runs); closed when it finishes."""
+        from mocpp_app.commands.progress import PlanProgressBar
+
+        if args.quiet:
+            return None
+        state["bar"] = PlanProgressBar(f"{job.treatment} #{job.index}", leave=False)
+        return state["bar"]
 
     def progress(done: int, total: int, outcome) -> None:
+        if state["bar"] is not None:
+            state["bar"].close()
+            state["bar"] = None
         key = "skipped" if outcome.skipped else ("failed" if outcome.error else "ran")
         state[key] += 1
         if outcome.skipped and done < total:
@@ -148,6 +160,7 @@ def run(args) -> int:
         inner_workers=problem.visibility.workers,
         progress=progress,
         problem=None if parallel else problem,
+        run_progress=run_progress,
     )
     elapsed = time.monotonic() - t0
     print(
