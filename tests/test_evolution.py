@@ -1,0 +1,159 @@
+"""NSGA-II and MOEA/D on the small sphere: reproducible, real evaluation counts, seeding, cancel,
+MOEA/D mating with real neighbours, and the runner's session file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocpp_app.planners.base import Termination
+from mocpp_app.planners.circling import circling_plans
+from mocpp_app.planners.moead import MoeadPlanner
+from mocpp_app.planners.nsga2 import Nsga2Planner
+
+
+@pytest.fixture
+def counted(sphere_problem, monkeypatch):
+    """The sphere problem with evaluate_many wrapped to count the plans actually passed to it."""
+    calls: list[int] = []
+    original = sphere_problem.evaluate_many
+
+    def evaluate_many(plans):
+        calls.append(len(plans))
+        return original(plans)
+
+    monkeypatch.setattr(sphere_problem, "evaluate_many", evaluate_many)
+    return sphere_problem, calls
+
+
+def _signature(result):
+    return [(r.waypoint_ids, r.coverage_score, r.energy) for r in result.plans], [
+        (h.generation, h.evaluations, h.hypervolume) for h in result.history
+    ]
+
+
+def test_nsga2_same_seed_same_result_and_other_seed_differs(sphere_problem):
+    params = {"generations": 6, "pop_size": 16}
+    a = Nsga2Planner().solve(sphere_problem, params, 7, Termination())
+    b = Nsga2Planner().solve(sphere_problem, params, 7, Termination())
+    c = Nsga2Planner().solve(sphere_problem, params, 8, Termination())
+    assert _signature(a) == _signature(b)
+    assert _signature(a) != _signature(c)
+    assert len(a.history) == 7 and a.history[-1].generation == 6
+
+
+def test_nsga2_counts_real_evaluations_one_batch_per_generation(counted):
+    problem, calls = counted
+    gens = 8
+    res = Nsga2Planner().solve(problem, {"generations": gens, "pop_size": 20}, 1, Termination())
+    assert res.evaluations == sum(calls)
+    assert len(calls) <= gens + 1  # initial population + at most one batch per generation
+    assert calls[0] == 20
+    assert res.evaluations < 20 * (gens + 1)  # unchanged clones are not re-evaluated
+    assert [h.evaluations for h in res.history][-1] == res.evaluations
+    for rec in res.plans:  # reported scores are true scores
+        ev = problem.evaluate(list(rec.waypoint_ids))
+        assert (ev.coverage_score, ev.energy) == (rec.coverage_score, rec.energy)
+
+
+def test_seeded_population_starts_from_circling_plans(sphere_problem):
+    pool = {tuple(p) for p in circling_plans(sphere_problem)}
+    seeded = Nsga2Planner().solve(
+        sphere_problem, {"generations": 0, "pop_size": 40, "p_seeded": 1.0}, 0, Termination()
+    )
+    assert {r.waypoint_ids for r in seeded.plans} <= pool
+    assert seeded.extra["seeded_initial"] == 40
+    unseeded = Nsga2Planner().solve(
+        sphere_problem, {"generations": 0, "pop_size": 40, "seeded": False}, 0, Termination()
+    )
+    assert unseeded.extra["seeded_initial"] == 0
+    assert not {r.waypoint_ids for r in unseeded.plans} & pool
+    assert all(2 <= len(r.waypoint_ids) <= 15 for r in unseeded.plans)
+
+
+def test_cancelled_run_returns_its_partial_front(sphere_problem):
+    term = Termination()
+    seen = []
+
+    def cb(progress):
+        seen.append(progress)
+        if progress.generation == 3:
+            term.cancel.set()
+
+    res = Nsga2Planner().solve(sphere_problem, {"generations": 400, "pop_size": 16}, 0, term, cb)
+    assert res.cancelled and res.history[-1].generation == 3 and len(seen) == 4
+    front = res.objectives()[res.nondominated()]
+    assert len(front) > 0
+    assert {tuple(p) for p in front} == {tuple(p) for p in seen[-1].front}
+
+
+def test_termination_limits_stop_nsga2(sphere_problem):
+    res = Nsga2Planner().solve(sphere_problem, {"pop_size": 16}, 0, Termination(max_evaluations=30))
+    assert 30 <= res.evaluations < 30 + 16
+    res = Nsga2Planner().solve(sphere_problem, {"pop_size": 16}, 0, Termination(max_generations=2))
+    assert res.history[-1].generation == 2
+
+
+def test_moead_mates_with_real_neighbours_and_stops_on_real_evaluations(counted):
+    problem, calls = counted
+    res = MoeadPlanner().solve(problem, {"evaluations": 120, "pop_size": 20}, 3, Termination())
+    assert res.evaluations == sum(calls) == 120  # exactly the budget, counted by us
+    assert res.extra["platypus_nfe"] > res.evaluations  # Platypus' own counter overcounts
+    assert res.extra["self_matings"] == 0
+    m, nb = res.extra["matings"], res.extra["neighbour_matings"]
+    # partner from the neighbourhood with p delta (0.8), else from the whole population
+    assert m > 60 and 0.65 < nb / m < 0.97
+    assert len(calls) == len(res.history)  # one batch per generation
+
+
+def test_moead_partner_is_never_itself_and_comes_from_the_neighbourhood():
+    import random
+
+    from platypus import Problem
+
+    from mocpp_app.planners.moead import BatchedMOEAD
+
+    algo = BatchedMOEAD(Problem(1, 2), random.Random(0), None, None, population_size=20, delta=1.0)
+    algo.weights = [[i / 19, 1 - i / 19] for i in range(20)]
+    algo.neighborhoods = [sorted(range(20), key=lambda j, i=i: abs(i - j))[:10] for i in range(20)]
+    assert all(algo.neighborhoods[i][0] == i for i in range(20))  # Platypus' order: itself first
+    for i in range(20):
+        for _ in range(50):
+            mating = algo._get_mating_indices(i)
+            assert mating[0] != i and mating[0] in algo.neighborhoods[i]
+            assert sorted(mating) == sorted(algo.neighborhoods[i])
+
+
+def test_moead_same_seed_same_result(sphere_problem):
+    params = {"evaluations": 60, "pop_size": 12}
+    a = MoeadPlanner().solve(sphere_problem, params, 5, Termination())
+    b = MoeadPlanner().solve(sphere_problem, params, 5, Termination())
+    assert _signature(a) == _signature(b)
+
+
+def test_runner_writes_valid_session_files_during_and_after_the_run(sphere_problem, tmp_path, monkeypatch):
+    from mocpp_app.planners import runner
+    from mocpp_app.runs import RUN_FORMAT, SessionStore
+
+    monkeypatch.setattr(runner, "SESSION_WRITE_INTERVAL_S", 0.0)
+    store = SessionStore(tmp_path)
+    sid = store.new_id("nsga2")
+    snapshots = []
+
+    def cb(progress):
+        if progress.generation >= 1:
+            snapshots.append(store.load(sid))
+
+    result, run = runner.execute(
+        sphere_problem, "nsga2", {"generations": 3, "pop_size": 12}, 0, Termination(), cb, (store, sid)
+    )
+    assert len(snapshots) == 3
+    for snap in snapshots:
+        assert snap["format"] == RUN_FORMAT and snap["plans"] and snap["extra"]["running"]
+        assert all(p["nondominated"] for p in snap["plans"])
+    final = store.load(sid)
+    assert final == run and final["evaluations"] == result.evaluations
+    assert final["reference_point"][0] == pytest.approx(1.01)
+    hv = [h["hypervolume"] for h in final["history"]]
+    assert np.all(np.diff(hv) >= -1e-9)  # the archive's front never loses hypervolume
+    assert final["hypervolume"] == pytest.approx(hv[-1], abs=1e-5)

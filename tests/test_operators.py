@@ -1,0 +1,101 @@
+"""Genome operators: valid IDs, lengths >= 2, crossover made of the parents' parts; hypervolume."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+
+from mocpp_app.analysis.hypervolume import hypervolume
+from mocpp_app.planners import operators as ops
+
+
+def test_random_plans_have_valid_ids_and_lengths_2_to_15():
+    rng = random.Random(1)
+    plans = [ops.random_plan(rng, 50) for _ in range(2000)]
+    lengths = [len(p) for p in plans]
+    assert min(lengths) >= 2 and max(lengths) <= 15
+    assert all(0 <= v < 50 for p in plans for v in p)
+    assert all(a != b for p in plans for a, b in zip(p, p[1:]))
+
+
+def test_crossover_children_are_prefix_of_one_parent_and_suffix_of_the_other():
+    rng = random.Random(0)
+    a, b = [1, 2, 3], [4, 5, 6]
+    allowed = {(tuple(a[:i] + b[j:]), tuple(b[:j] + a[i:])) for i in range(1, 4) for j in range(1, 4)}
+    seen = set()
+    for _ in range(500):
+        c1, c2 = ops.messy_crossover(rng, a, b)
+        assert c1 and c2  # cuts in 1..len: never empty
+        assert sorted(c1 + c2) == [1, 2, 3, 4, 5, 6]
+        seen.add((tuple(c1), tuple(c2)))
+    assert seen == allowed  # exactly the 3 x 3 pairs of cuts, each of them occurring
+
+
+def test_mutation_inserts_or_deletes_and_never_drops_below_two():
+    rng = random.Random(3)
+    for _ in range(2000):
+        plan = ops.random_plan(rng, 30)
+        out = ops.mutate(rng, plan, 30)
+        assert len(out) in (len(plan) - 1, len(plan), len(plan) + 1)
+        assert len(out) >= 2 and all(0 <= v < 30 for v in out)
+        if len(plan) == 2:
+            assert len(out) >= 2
+
+
+def test_repair_removes_consecutive_duplicates_and_pads_to_two():
+    rng = random.Random(0)
+    assert ops.dedupe([1, 1, 2, 2, 2, 3, 1, 1]) == [1, 2, 3, 1]
+    for plan in ([], [4], [4, 4, 4], [7, 7]):
+        out = ops.repair(rng, plan, 10)
+        assert len(out) >= 2 and all(a != b for a, b in zip(out, out[1:]))
+
+
+def test_operators_chain_keeps_ids_valid():
+    rng = random.Random(5)
+    pop = [ops.random_plan(rng, 20) for _ in range(40)]
+    for _ in range(200):
+        a, b = rng.sample(pop, 2)
+        c1, c2 = ops.messy_crossover(rng, a, b)
+        for c in (c1, c2):
+            c = ops.repair(rng, ops.mutate(rng, c, 20), 20)
+            assert len(c) >= 2 and all(0 <= v < 20 for v in c)
+            pop[rng.randrange(len(pop))] = c
+
+
+def test_seeding_draws_copies_from_the_pool():
+    rng = random.Random(0)
+    pool = [[100, 101, 102], [200, 201]]
+    genomes, seeded = ops.initial_genomes(rng, 400, 50, pool, 0.35)
+    from_pool = [g for g in genomes if g in pool]
+    assert len(from_pool) == seeded and 100 < seeded < 180  # about 35 %
+    assert {tuple(g) for g in from_pool} == {tuple(p) for p in pool}
+    assert all(max(g) < 50 for g in genomes if g not in pool)
+    genomes[0].append(1)
+    assert pool == [[100, 101, 102], [200, 201]]  # copies, not the pool's lists
+    none, k = ops.initial_genomes(random.Random(0), 50, 50, pool, 0.0)
+    assert k == 0 and all(g not in pool for g in none)
+
+
+def test_hypervolume_of_a_known_front_by_hand():
+    front = np.array([[0.0, 60.0], [0.5, 20.0], [0.9, 5.0]])
+    ref = (1.0, 100.0)
+    # staircase: 1.0*40 (0..1 x 60..100) + 0.5*40 (0.5..1 x 20..60) + 0.1*15 (0.9..1 x 5..20)
+    assert hypervolume(front, ref) == pytest.approx(40.0 + 20.0 + 1.5)
+    # points outside the reference box add nothing
+    assert hypervolume(np.vstack([front, [[1.2, 1.0], [0.1, 150.0]]]), ref) == pytest.approx(61.5)
+    assert hypervolume(np.zeros((0, 2)), ref) == 0.0
+
+
+def test_front_archive_keeps_only_nondominated_unique_genomes():
+    from mocpp_app.planners.base import PlanRecord
+
+    def rec(c, e):
+        return PlanRecord(np.zeros((2, 3)), (0, 1), c, e, 0)
+
+    arch = ops.FrontArchive()
+    arch.add([[1, 2], [3, 4], [5, 6]], [rec(0.5, 10), rec(0.4, 12), rec(0.6, 11)])
+    assert sorted(map(tuple, arch.front().tolist())) == [(0.4, 12.0), (0.5, 10.0)]
+    arch.add([[1, 2], [7, 8]], [rec(0.5, 10), rec(0.1, 5)])
+    assert arch.genomes == [(7, 8)]
