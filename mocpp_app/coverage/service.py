@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import time
 from concurrent.futures import ProcessPoolExecutor
 
@@ -21,6 +22,8 @@ _worker: dict = {}
 
 
 def _init_worker(vertices, faces, settings_dict, engine_name, centre) -> None:
+    # Ctrl-C reaches the whole process group: the parent cancels cleanly, workers must not die mid-batch.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _worker["engine"] = make_engine(engine_name, vertices, faces)
     _worker["settings"] = ModelSettings.from_dict(settings_dict)
     _worker["centre"] = centre
