@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mocpp_app.analysis.stats import a12, a12_magnitude, mann_whitney, median_ci, pairwise_tests
+from mocpp_app.analysis.stats import (
+    a12,
+    a12_magnitude,
+    mann_whitney,
+    median_ci,
+    median_difference_ci,
+    pairwise_tests,
+)
 
 
 def test_a12_known_samples() -> None:
@@ -62,3 +69,15 @@ def test_pairwise_tests_every_pair() -> None:
     assert [(r["a"], r["b"]) for r in res] == [("x", "y"), ("x", "z"), ("y", "z")]
     assert res[0]["a12"] == 0.0 and res[2]["a12"] == 1.0 and res[1]["a12"] == 0.5
     assert {"n_a", "n_b", "u", "p_value", "magnitude"} <= set(res[0])
+
+
+def test_median_difference_ci() -> None:
+    rng = np.random.default_rng(2)
+    a = rng.normal(110, 2, 20)
+    b = rng.normal(100, 2, 20)
+    d = median_difference_ci(a, b)
+    assert d.median == pytest.approx(np.median(a) - np.median(b))
+    assert 5 < d.low <= d.median <= d.high < 15  # excludes 0: a clear difference
+    same = median_difference_ci(a, a + 0.0)
+    assert same.low <= 0 <= same.high
+    assert median_difference_ci([1.0], [2.0]).to_dict()["median"] == -1.0

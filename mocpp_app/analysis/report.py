@@ -173,8 +173,9 @@ def summarize(
         }
     pairs = pairwise_tests({t.name: t.hv for t in treatments})
     for p in pairs:
-        for k in ("u", "p_value", "a12"):
+        for k in ("u", "p_value", "a12", "median_diff"):
             p[k] = _r(p[k], 8)
+        p["median_diff_ci"] = [_r(v, 8) for v in p["median_diff_ci"]]
     structure = meta.get("structure") or {}
     return {
         "format": SUMMARY_FORMAT,
@@ -442,6 +443,11 @@ def _table(header: list[str], rows: list[list[Any]], classes: list[list[str]] | 
     return "\n".join(out) + "</table>"
 
 
+def _interval(ci) -> str:
+    lo, hi = ci
+    return "n/a" if lo is None or hi is None else f"[{lo:.4g}, {hi:.4g}]"
+
+
 def render_html(summary: dict[str, Any], figs: list[tuple[str, str, Any]]) -> str:
     """The report page; the first figure carries plotly.js, the others reuse it."""
     s = summary
@@ -465,7 +471,7 @@ def render_html(summary: dict[str, Any], figs: list[tuple[str, str, Any]]) -> st
                 name,
                 t["n_runs"],
                 t["hv_median"],
-                f"[{lo:.4g}, {hi:.4g}]" if lo is not None else "n/a",
+                _interval((lo, hi)),
                 t["evaluations_median"],
                 t["runtime_median"],
                 t["front_size_median"],
@@ -497,13 +503,14 @@ def render_html(summary: dict[str, Any], figs: list[tuple[str, str, Any]]) -> st
                     pv if pv is not None else "n/a",
                     p["a12"] if p["a12"] is not None else "n/a",
                     p["magnitude"],
+                    p["median_diff"] if p["median_diff"] is not None else "n/a",
+                    _interval(p["median_diff_ci"]),
                 ]
             )
             sig = "sig" if pv is not None and pv < 0.05 else ""
-            classes.append(["", "", sig, "", ""])
-        parts.append(
-            _table(["A", "B", "Mann-Whitney p (two-sided)", "A12 = P(HV_A > HV_B)", "effect"], rows, classes)
-        )
+            classes.append(["", "", sig, "", "", "", ""])
+        header = ["A", "B", "Mann-Whitney p (two-sided)", "A12 = P(HV_A > HV_B)", "effect"]
+        parts.append(_table([*header, "median A - B", "95% CI"], rows, classes))
         parts.append(
             "<p class='note'>Bold: p &lt; 0.05, uncorrected for multiple comparisons. "
             "A12 above 0.5 favours A.</p>"

@@ -70,6 +70,46 @@ def median_ci(
     return MedianCI(med, float(x.min()), float(x.max()), int(x.size), "degenerate")
 
 
+def _median_diff(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.median(x, axis=axis) - np.median(y, axis=axis)
+
+
+def median_difference_ci(
+    a: Sequence[float] | np.ndarray,
+    b: Sequence[float] | np.ndarray,
+    confidence: float = 0.95,
+    n_resamples: int = N_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> MedianCI:
+    """median(a) - median(b) with a bootstrap CI (independent resampling of both samples), so a
+    difference like NSGA-II vs MOEA/D is reported with its uncertainty, not only a p-value."""
+    x = np.asarray(a, dtype=float).ravel()
+    y = np.asarray(b, dtype=float).ravel()
+    x, y = x[np.isfinite(x)], y[np.isfinite(y)]
+    if x.size == 0 or y.size == 0:
+        return MedianCI(float("nan"), float("nan"), float("nan"), 0, "degenerate")
+    diff = float(np.median(x) - np.median(y))
+    n = int(min(x.size, y.size))
+    if x.size < 2 or y.size < 2 or (np.all(x == x[0]) and np.all(y == y[0])):
+        return MedianCI(diff, diff, diff, n, "degenerate")
+    for method in ("BCa", "percentile"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = stats.bootstrap(
+                (x, y),
+                _median_diff,
+                n_resamples=n_resamples,
+                confidence_level=confidence,
+                method=method,
+                vectorized=True,
+                rng=np.random.default_rng(seed),
+            )
+        lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+        if np.isfinite(lo) and np.isfinite(hi):
+            return MedianCI(diff, min(lo, diff), max(hi, diff), n, method)
+    return MedianCI(diff, diff, diff, n, "degenerate")
+
+
 def mann_whitney(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> tuple[float, float]:
     """Two-sided Mann-Whitney U test of a vs b: (U statistic of a, p-value); NaNs when a side is empty."""
     x = np.asarray(a, dtype=float).ravel()
@@ -108,12 +148,14 @@ def a12_magnitude(value: float) -> str:
 
 
 def pairwise_tests(samples: Mapping[str, Sequence[float] | np.ndarray]) -> list[dict[str, Any]]:
-    """Every unordered pair of treatments: U, two-sided p, A12 (of the first over the second)."""
+    """Every unordered pair of treatments: U, two-sided p, A12 (of the first over the second) and the
+    difference of medians with its bootstrap CI."""
     out = []
     for name_a, name_b in itertools.combinations(samples, 2):
         a, b = samples[name_a], samples[name_b]
         u, p = mann_whitney(a, b)
         eff = a12(a, b)
+        diff = median_difference_ci(a, b)
         out.append(
             {
                 "a": name_a,
@@ -124,6 +166,8 @@ def pairwise_tests(samples: Mapping[str, Sequence[float] | np.ndarray]) -> list[
                 "p_value": p,
                 "a12": eff,
                 "magnitude": a12_magnitude(eff),
+                "median_diff": diff.median,
+                "median_diff_ci": [diff.low, diff.high],
             }
         )
     return out

@@ -43,7 +43,13 @@ def run(args) -> int:
     for p in summary["pairwise"]:
         pv = "n/a" if p["p_value"] is None else f"{p['p_value']:.3g}"
         a12 = "n/a" if p["a12"] is None else f"{p['a12']:.3f}"
-        print(f"{p['a']} vs {p['b']}: Mann-Whitney p {pv}, A12 {a12} ({p['magnitude']})")
+        lo, hi = p["median_diff_ci"]
+        diff = (
+            ""
+            if p["median_diff"] is None
+            else f", median difference {p['median_diff']:.4g} [{lo:.4g}, {hi:.4g}]"
+        )
+        print(f"{p['a']} vs {p['b']}: Mann-Whitney p {pv}, A12 {a12} ({p['magnitude']}){diff}")
     note(args, f"wrote {summary['report']} and {args.dir.rstrip('/')}/summary.json")
     for f in summary["figures"]:
         note(args, f"wrote {f}")
