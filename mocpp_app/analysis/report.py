@@ -188,19 +188,26 @@ def summarize(
         "treatments": per,
         "pairwise": pairs,
         "compare": None if compare is None else {"a": compare[0], "b": compare[1]},
-        "published": _published(structure.get("name"), ref),
+        "published": _published(structure.get("name"), ref, treatments),
     }
 
 
-def _published(name: str | None, ref: np.ndarray) -> dict[str, Any] | None:
+def _published(name: str | None, ref: np.ndarray, treatments: list[TreatmentData]) -> dict[str, Any] | None:
+    """The paper's medians for this structure, and ours recomputed at the paper's reference point
+    (the only way the numbers can be set side by side)."""
     if name not in PUBLISHED_HV:
         return None
     nsga2, moead = PUBLISHED_HV[name]
+    ours = {}
+    for t in treatments:
+        hv = [hypervolume(r.objectives, PUBLISHED_REF) for r in t.runs]
+        ours[t.name] = _r(float(np.median(hv)))
     return {
         "hv_median_nsga2": nsga2,
         "hv_median_moead": moead,
         "reference_point": list(PUBLISHED_REF),
         "same_reference_point": bool(np.allclose(ref, PUBLISHED_REF)),
+        "hv_median_at_published_reference": ours,
     }
 
 
@@ -521,7 +528,12 @@ def render_html(summary: dict[str, Any], figs: list[tuple[str, str, Any]]) -> st
         parts.append(
             f"<p class='note'>Published median hypervolume (20 runs, reference point "
             f"({pub['reference_point'][0]}, {pub['reference_point'][1]})): NSGA-II {pub['hv_median_nsga2']}, "
-            f"MOEA/D {pub['hv_median_moead']}. This experiment uses {same} reference point.</p>"
+            f"MOEA/D {pub['hv_median_moead']}. This experiment uses {same} reference point; "
+            "its medians at the published point: "
+            + html.escape(
+                ", ".join(f"{k} {v:.4g}" for k, v in pub["hv_median_at_published_reference"].items())
+            )
+            + ".</p>"
         )
     for k, (fid, title, fig) in enumerate(figs):
         parts.append(f"<h2 id='{fid}'>{html.escape(title)}</h2>")
