@@ -10,12 +10,14 @@ from __future__ import annotations
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 from mocpp_app.commands.common import (
     add_planner_params,
     add_settings_options,
     add_structure_option,
+    note,
     planner_params_from_args,
     problem_from_args,
 )
@@ -57,11 +59,13 @@ class _CancelOnInterrupt:
 
     def __init__(self, cancel: threading.Event, say) -> None:
         self.cancel, self.say, self._old = cancel, say, None
+        self.fired = False
 
     def _handler(self, signum, frame) -> None:
         if self.cancel.is_set():
             raise KeyboardInterrupt
         self.cancel.set()
+        self.fired = True
         self.say("interrupted: finishing the current generation and writing the run file")
 
     def __enter__(self):
@@ -83,6 +87,10 @@ def run(args) -> int:
 
     cls = get_planner(args.planner)
     params = planner_params_from_args(args, cls)
+    declared = {p.name for p in cls.params} | {"generations", "evaluations"}  # the last two: Termination
+    unused = sorted(k[6:] for k, v in vars(args).items() if k.startswith("param_") and v is not None)
+    for name in (n for n in unused if n not in declared):
+        note(args, f"--{name.replace('_', '-')} is not a {cls.name} parameter; ignored")
     termination = Termination(
         max_generations=_int_option(args, "generations"),
         max_evaluations=_int_option(args, "evaluations"),
@@ -96,8 +104,8 @@ def run(args) -> int:
     with problem_from_args(args) as problem:
         with PlanProgressBar(f"{args.planner} {problem.structure.name}", args.quiet) as bar:
             bar.write(f"grid: {problem.grid.count} candidate waypoints; computing the circling sweeps")
-            with _CancelOnInterrupt(termination.cancel, bar.write):
-                termination.started = __import__("time").monotonic()
+            with _CancelOnInterrupt(termination.cancel, bar.write) as interrupted:
+                termination.started = time.monotonic()
                 result, run_doc = execute(problem, args.planner, params, args.seed, termination, bar, session)
         write_json_atomic(out, run_doc)
     nd = int(sum(p["nondominated"] for p in run_doc["plans"]))
@@ -110,4 +118,4 @@ def run(args) -> int:
         f"(ref {run_doc['reference_point'][0]:.2f}, {run_doc['reference_point'][1]:.2f}), "
         f"{result.runtime_s:.1f} s -> {out}{where}\n"
     )
-    return 0
+    return 130 if interrupted.fired else 0  # the run file is written either way

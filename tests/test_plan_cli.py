@@ -1,0 +1,123 @@
+"""`mocpp plan` and `mocpp export` end to end on the small sphere (64 px, raster, one worker)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from mocpp_app.cli import build_parser, main
+from mocpp_app.geometry.structure import load_structure
+from mocpp_app.planners import load_planners
+from mocpp_app.problem import InspectionProblem
+from mocpp_app.runs import PLAN_FORMAT, RUN_FORMAT
+from mocpp_app.settings import ModelSettings
+
+SMALL = ["--resolution", "64", "--engine", "raster", "--workers", "1", "--quiet"]
+
+
+def test_plan_writes_a_run_file_whose_scores_equal_evaluate(tmp_path, capsys):
+    out = tmp_path / "run.json"
+    argv = ["plan", "--structure", "sphere", "--planner", "nsga2", "--generations", "4"]
+    rc = main([*argv, "--pop-size", "12", "--seed", "3", "--out", str(out), *SMALL])
+    assert rc == 0
+    summary = capsys.readouterr().out.strip().splitlines()
+    assert len(summary) == 1 and "nsga2" in summary[0] and "hypervolume" in summary[0]
+    run = json.loads(out.read_text())
+    assert run["format"] == RUN_FORMAT and run["planner"]["name"] == "nsga2"
+    assert run["planner"]["params"]["pop_size"] == 12 and run["planner"]["seed"] == 3
+    assert run["settings"]["resolution"] == 64 and run["history"][-1]["generation"] == 4
+    assert run["evaluations"] == run["history"][-1]["evaluations"] > 0
+    assert run["reference_point"][0] == pytest.approx(1.01) and run["hypervolume"] > 0
+    assert any(p["nondominated"] for p in run["plans"])
+    problem = InspectionProblem(load_structure("sphere"), ModelSettings(resolution=64), engine="raster")
+    try:
+        for p in run["plans"]:
+            by_ids = problem.evaluate(p["waypoint_ids"])
+            by_pos = problem.evaluate(p["waypoints"])
+            assert by_ids.coverage_score == pytest.approx(p["coverage_score"], abs=1e-6)
+            assert by_ids.energy == pytest.approx(p["energy"], abs=1e-5)
+            assert by_pos.energy == pytest.approx(p["energy"], abs=1e-3)
+            assert len(p["yaw_deg"]) == len(p["waypoints"]) - 1
+    finally:
+        problem.close()
+
+    plan_out = tmp_path / "plan.json"
+    assert main(["export", str(out), "--plan-id", "0", "--out", str(plan_out)]) == 0
+    plan = json.loads(plan_out.read_text())
+    assert plan["format"] == PLAN_FORMAT and plan["planner"] == "nsga2"
+    assert len(plan["edges"]) == len(plan["waypoints"]) - 1
+    assert plan["energy"] == run["plans"][0]["energy"]
+    assert main(["export", str(out), "--plan-id", "9999"]) == 2
+
+
+def test_plan_moead_and_circling_and_sessions(tmp_path):
+    sessions = tmp_path / "sessions"
+    out = tmp_path / "m.json"
+    argv = ["plan", "--structure", "sphere", "--planner", "moead", "--evaluations", "50"]
+    assert (
+        main(
+            [*argv, "--pop-size", "12", "--no-seeded", "--out", str(out), "--sessions", str(sessions), *SMALL]
+        )
+        == 0
+    )
+    run = json.loads(out.read_text())
+    assert run["evaluations"] == 50 and run["planner"]["params"]["seeded"] is False
+    (session_file,) = sessions.glob("*/run.json")
+    assert json.loads(session_file.read_text()) == run
+    out = tmp_path / "c.json"
+    assert main(["plan", "--structure", "sphere", "--planner", "circling", "--out", str(out), *SMALL]) == 0
+    circ = json.loads(out.read_text())
+    assert len(circ["plans"]) >= 5 and circ["plans"][0]["coverage_score"] < 0.05
+
+
+def test_every_declared_param_of_every_planner_is_an_option():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command").choices["plan"]
+    dests = {a.dest for a in sub._actions}
+    planners = load_planners()
+    assert {"nsga2", "moead", "circling"} <= set(planners)
+    for cls in planners.values():
+        for p in cls.params:
+            assert f"param_{p.name}" in dests, (cls.name, p.name)
+    args = sub.parse_args(["--structure", "sphere", "--planner", "nsga2", "--no-seeded"])
+    assert args.param_seeded is False
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["--structure", "nosuch", "--planner", "nsga2"],
+        ["--structure", "sphere", "--planner", "nsga2", "--pop-size", "abc"],
+        ["--structure", "sphere", "--planner", "nsga2", "--pop-size", "10"],  # not a multiple of 4
+        ["--structure", "sphere", "--planner", "nsga2", "--generations", "-3"],
+        ["--structure", "sphere", "--planner", "nsga2", "--p-mutation", "2"],
+    ],
+)
+def test_bad_input_is_a_one_line_error_and_exit_2(extra, tmp_path, capsys):
+    rc = main(["plan", *extra, "--out", str(tmp_path / "x.json"), *SMALL])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("mocpp: error:")
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_cleanly_and_still_writes_the_run_file(tmp_path):
+    out = tmp_path / "run.json"
+    cmd = [sys.executable, "-m", "mocpp_app", "plan", "--structure", "sphere", "--planner", "nsga2"]
+    cmd += ["--out", str(out), "--resolution", "64", "--engine", "raster", "--workers", "2"]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    deadline = time.monotonic() + 60
+    time.sleep(8)
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal does: the whole process group
+    stdout, stderr = proc.communicate(timeout=max(5, deadline - time.monotonic()))
+    assert proc.returncode == 130, stderr[-2000:]
+    assert "Traceback" not in stderr and "cancelled" in stdout
+    run = json.loads(out.read_text())
+    assert run["cancelled"] is True and run["plans"] and run["history"]
