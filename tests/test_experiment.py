@@ -102,6 +102,8 @@ def test_treatment_names_map_to_planner_and_params() -> None:
     assert small.params["pop_size"] == 8 and small.params["generations"] == 2  # the name wins
     assert small.params["p_seeded"] == 0.5  # an override applies where the name is silent
     assert parse_treatment("circling").params == parse_treatment("circling", {"pop_size": "8"}).params
+    sampling = parse_treatment("sampling")
+    assert sampling.params["starts"] == 1 and parse_treatment("sampling[starts=3]").params["starts"] == 3
     assert split_list("a[x=1,y=2],b, c") == ["a[x=1,y=2]", "b", "c"]
     for bad in ("nope", "circling-seeded", "nsga2[pop_size=abc]", "nsga2[pop_size]", "nsga2[x=1]", "a/b"):
         with pytest.raises(MocppError):

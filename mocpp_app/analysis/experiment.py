@@ -79,8 +79,9 @@ def parse_treatment(spec: str, overrides: dict[str, Any] | None = None) -> Treat
     """``planner[-seeded|-unseeded][k=v,...]`` -> Treatment, parameters validated by the planner.
 
     For a planner that declares ``seeded``, the bare name means unseeded (``nsga2`` vs
-    ``nsga2-seeded``). `overrides` (from the command line) apply to every planner declaring them;
-    the name's own settings win over them.
+    ``nsga2-seeded``); a planner with several random ``starts`` (sampling) gets one per run unless
+    told otherwise, so the runs of a treatment are its distinct starts. `overrides` (from the
+    command line) apply to every planner declaring them; the name's own settings win over them.
     """
     from mocpp_app.planners import get_planner, load_planners
 
@@ -110,6 +111,8 @@ def parse_treatment(spec: str, overrides: dict[str, Any] | None = None) -> Treat
             raise MocppError(f"bad treatment {spec!r}: expected param=value inside [...], got {item!r}")
         own[key.strip()] = value.strip()
     given.update(own)
+    if "starts" in declared and "starts" not in given:
+        given["starts"] = 1  # one random start per run (drawn from the run's seed): runs differ by start
     params = cls.resolve_params(given)
     name = base if not own else f"{base}[{','.join(f'{k}={_fmt(params[k])}' for k in own)}]"
     return Treatment(name, planner, params)
@@ -303,7 +306,7 @@ class Experiment:
                     workers=workers,
                     treatment=t.name,
                     planner=t.planner,
-                    params=per_run_params(t, index),
+                    params=dict(t.params),
                     seed=self.base_seed + index,
                     index=index,
                     termination=termination_spec(t.planner, t.params),
@@ -325,24 +328,6 @@ class Experiment:
             "base_seed": self.base_seed,
             "treatments": [t.to_dict() for t in self.treatments],
         }
-
-
-def per_run_params(treatment: Treatment, index: int) -> dict[str, Any]:
-    """Parameters of run `index`: a planner with several start configurations (sampling) gets one
-    distinct start per run instead of all of them in every run."""
-    params = dict(treatment.params)
-    for name in ("start_index", "start"):
-        if name in params and isinstance(params[name], int) and not isinstance(params[name], bool):
-            params[name] = index
-            for count in ("starts", "n_starts"):
-                if count in params:
-                    params[count] = 1
-            break
-    else:
-        for count in ("starts", "n_starts"):
-            if count in params and isinstance(params[count], int):
-                params[count] = 1
-    return params
 
 
 def prepare(exp: Experiment) -> Experiment:
