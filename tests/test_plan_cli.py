@@ -107,16 +107,19 @@ def test_bad_input_is_a_one_line_error_and_exit_2(extra, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_ctrl_c_stops_cleanly_and_still_writes_the_run_file(tmp_path):
-    out = tmp_path / "run.json"
+    out, sessions = tmp_path / "run.json", tmp_path / "sessions"
     cmd = [sys.executable, "-m", "mocpp_app", "plan", "--structure", "sphere", "--planner", "nsga2"]
-    cmd += ["--out", str(out), "--resolution", "64", "--engine", "raster", "--workers", "2"]
+    cmd += ["--out", str(out), "--sessions", str(sessions), "--quiet"]
+    cmd += ["--resolution", "64", "--engine", "raster", "--workers", "2"]
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
     )
-    deadline = time.monotonic() + 60
-    time.sleep(8)
+    deadline = time.monotonic() + 120
+    while not list(sessions.glob("*/run.json")):  # the run has reported its first generation
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGINT)  # as a terminal does: the whole process group
-    stdout, stderr = proc.communicate(timeout=max(5, deadline - time.monotonic()))
+    stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr[-2000:]
     assert "Traceback" not in stderr and "cancelled" in stdout
     run = json.loads(out.read_text())
