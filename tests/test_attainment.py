@@ -65,3 +65,13 @@ def test_hypervolume_by_hand() -> None:
     front = np.array([[0.5, 0.5], [0.8, 0.1]])
     # box1 [0.5,1]x[0.5,1] = 0.25; box2 [0.8,1]x[0.1,1] = 0.18; overlap [0.8,1]x[0.5,1] = 0.1
     assert moocore.hypervolume(front, ref=[1, 1]) == pytest.approx(0.25 + 0.18 - 0.1)
+
+
+def test_project_hypervolume_by_hand() -> None:
+    from mocpp_app.analysis.hypervolume import hypervolume
+
+    front = np.array([[0.5, 0.5], [0.8, 0.1], [2.0, 0.0], [0.9, 0.9]])  # (2, 0) is outside the box
+    assert hypervolume(front, (1.0, 1.0)) == pytest.approx(0.25 + 0.18 - 0.1)
+    assert hypervolume(np.zeros((0, 2)), (1.0, 1.0)) == 0.0
+    # a single plan with full coverage at energy 30 against (1.01, 100): 1.01 x 70
+    assert hypervolume([[0.0, 30.0]], (1.01, 100.0)) == pytest.approx(70.7)
