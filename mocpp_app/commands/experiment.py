@@ -153,15 +153,20 @@ def run(args) -> int:
             f"eta {_hms(eta)})",
         )
 
-    run_experiment(
-        exp,
-        processes=processes,
-        dask_address=args.dask,
-        inner_workers=problem.visibility.workers,
-        progress=progress,
-        problem=None if parallel else problem,
-        run_progress=run_progress,
-    )
+    try:
+        run_experiment(
+            exp,
+            processes=processes,
+            dask_address=args.dask,
+            inner_workers=problem.visibility.workers,
+            progress=progress,
+            problem=None if parallel else problem,
+            run_progress=run_progress,
+        )
+    finally:
+        if state["bar"] is not None:
+            state["bar"].close()
+        problem.close()
     elapsed = time.monotonic() - t0
     print(
         f"experiment {args.out}: {state['ran']} run(s) made, {state['skipped']} already there, "
