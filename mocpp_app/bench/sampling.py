@@ -1,0 +1,99 @@
+"""`mocpp bench sampling`: the sampling planner's sweep over f, with per-f cost and quality figures.
+
+Per f: roadmap size, IP size, roadmap and IP time, achieved coverage (and whether f was reachable);
+then the sweep's wall time, the front's hypervolume at the structure's reference point, and the
+guarantee check (achieved coverage >= f for every f, or f reported unreachable).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from mocpp_app.commands.common import add_settings_options, add_structure_option, problem_from_args
+
+
+def register(bsub) -> None:
+    p = bsub.add_parser("sampling", help="sampling planner sweep over f: time, sizes, coverage per f, HV")
+    add_structure_option(p)
+    p.add_argument("--starts", type=int, default=1, help="random starts (default 1)")
+    p.add_argument("--f", default=None, help="targets, comma separated (default: 11 in [0.1, f_max])")
+    p.add_argument("--f-max", type=float, default=None, help="largest target (default: reachable coverage)")
+    p.add_argument("--k", type=int, default=None, help="roadmap neighbours per sample")
+    p.add_argument("--ip-time-limit", type=float, default=None, help="seconds per integer program")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="also write the run file here")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_settings_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from mocpp_app.commands.progress import PlanProgressBar
+    from mocpp_app.planners.base import Termination
+    from mocpp_app.planners.runner import execute
+    from mocpp_app.runs import write_json_atomic
+
+    params: dict = {"starts": args.starts}
+    if args.f:
+        params["f"] = args.f
+    if args.f_max is not None:
+        params["f_max"] = args.f_max
+    if args.k is not None:
+        params["k"] = args.k
+    if args.ip_time_limit is not None:
+        params["ip_time_limit"] = args.ip_time_limit
+    with problem_from_args(args) as problem:
+        reach_s = None
+        reach = None
+        if not args.f and args.f_max is None:
+            from mocpp_app.geometry.reachable import reachable_coverage
+
+            t = time.perf_counter()
+            reach, _ = reachable_coverage(problem)
+            reach_s = time.perf_counter() - t
+        t0 = time.perf_counter()
+        with PlanProgressBar(f"bench sampling {problem.structure.name}", args.quiet) as bar:
+            result, doc = execute(problem, "sampling", params, args.seed, Termination(), bar)
+        wall = time.perf_counter() - t0
+        if args.out:
+            write_json_atomic(args.out, doc)
+        lines = [
+            f"structure {problem.structure.name} triangles {problem.structure.triangles}",
+            f"model resolution {problem.settings.resolution} engine {problem.visibility.engine_name}"
+            f" workers {problem.visibility.workers}",
+        ]
+        if reach is not None:
+            lines.append(f"reachable_coverage {reach:.4f} (computed or loaded in {reach_s:.1f} s)")
+        lines.append(
+            "start f reachable achieved energy waypoints roadmap_V roadmap_E ip_vars ip_cons ip_rows "
+            "ip_optimal roadmap_s ip_s plan_s"
+        )
+        ok = True
+        for r in result.extra["per_f"]:
+            lines.append(
+                f"{r['start']} {r['f']:.4f} {'yes' if r['reachable'] else 'NO'} {r['achieved_coverage']:.4f}"
+                f" {r['energy']:.2f} {r['waypoints']} {r['roadmap_vertices']} {r['roadmap_edges']}"
+                f" {r['ip_variables']} {r['ip_constraints']} {r['ip_cover_rows']}"
+                f" {'yes' if r['ip_optimal'] else 'no'} {r['roadmap_s']:.1f} {r['ip_s']:.1f}"
+                f" {r['solve_s']:.1f}"
+            )
+            ok &= r["achieved_coverage"] >= r["f"] - 1e-9 or not r["reachable"]
+        for msg in result.extra["unreachable"]:
+            lines.append(f"unreachable: {msg}")
+        full = [r for r in result.extra["per_f"] if r["f"] >= 0.999]
+        for r in full:
+            lines.append(
+                f"f=1.0 start {r['start']}: coverage {r['achieved_coverage']:.4f} energy {r['energy']:.2f}"
+                " (target coverage >= 0.995, energy <= 40; published 35.2-45.1 on the sphere)"
+            )
+        lines += [
+            f"plans {len(result.plans)} on_front {int(result.nondominated().sum())}",
+            f"sweep_wall_s {wall:.1f} (per start {wall / max(args.starts, 1):.1f})",
+            f"edges_computed {problem.visibility.edges_computed} coverage_s {problem.visibility.seconds:.1f}",
+            f"reference_point {doc['reference_point'][0]:.2f} {doc['reference_point'][1]:.3f}",
+            f"hypervolume {doc['hypervolume']:.4f}",
+            f"guarantee {'ok' if ok else 'VIOLATED'} (achieved >= f, or f reported unreachable)",
+        ]
+    sys.stdout.write("\n".join(lines) + "\n")
+    return 0
