@@ -10,13 +10,27 @@ def register(sub) -> None:
     add_structure_option(p)
     add_settings_options(p)
     p.add_argument("--out", help="write the grid (with its points) to this JSON file")
+    p.add_argument(
+        "--reachable",
+        action="store_true",
+        help="also compute reachable_coverage: the area fraction both cameras see from some candidate "
+        "waypoint at some heading (slow the first time, then cached)",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    problem = problem_from_args(args, workers=1)
+    problem = problem_from_args(args, workers=None if args.reachable else 1)
     data = problem.grid.describe()
+    if args.reachable:
+        from mocpp_app.geometry.reachable import reachable_coverage
+
+        fraction, mask = reachable_coverage(problem)
+        data["reachable_coverage"] = round(fraction, 6)
+        data["unreachable_triangles"] = int((~mask).sum())
+        data["unreachable_area"] = round(float(problem.face_areas[~mask].sum()), 4)
+        problem.close()
     if args.out:
         data["points"] = [[round(float(v), 4) for v in p] for p in problem.grid.points]
     emit_json(args, data)
