@@ -298,7 +298,9 @@ def test_cli_experiment_and_report_with_real_planners(tmp_path: Path) -> None:
     assert again.returncode == 0 and "0 run(s) made, 4 already there" in again.stdout and not again.stderr
 
 
-def test_cli_bad_input_exits_2(tmp_path: Path) -> None:
+def test_cli_bad_input_exits_2(tmp_path: Path, capsys) -> None:
+    from mocpp_app.cli import main
+
     cases = [
         ("report", str(tmp_path / "missing")),
         ("experiment", "--structure", "sphere", "--treatments", "nope", "--out", str(tmp_path / "x")),
@@ -314,8 +316,11 @@ def test_cli_bad_input_exits_2(tmp_path: Path) -> None:
             "--out",
             "x",
         ),
+        ("report", str(tmp_path), "--compare", "a,b,c"),
     ]
+    (tmp_path / "runs").mkdir()
     for case in cases:
-        res = mocpp(*case)
-        assert res.returncode == 2, (case, res.stderr)
-        assert res.stderr.strip().startswith("mocpp: error:") and len(res.stderr.strip().splitlines()) == 1
+        code = main(list(case))
+        err = capsys.readouterr().err
+        assert code == 2, (case, err)
+        assert err.strip().startswith("mocpp: error:") and len(err.strip().splitlines()) == 1, err
