@@ -14,6 +14,7 @@ uses f must cross delta(S), and an even-degree subgraph crosses it an even numbe
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -169,6 +170,13 @@ def greedy_walk(graph: TourGraph, rows: list[np.ndarray]) -> np.ndarray:
     return connect_walk(graph, counts)
 
 
+def _variable(prob, name: str, upper: int):
+    """An integer variable in [0, upper] (PuLP 3.3 attaches variables to the model)."""
+    if hasattr(prob, "add_variable"):
+        return prob.add_variable(name, 0, upper, cat=pulp.LpInteger)
+    return pulp.LpVariable(name, 0, upper, cat=pulp.LpInteger)
+
+
 def _add_set_cut(prob, x, e_arr: np.ndarray, s_mask: np.ndarray, root: int, seen: set[bytes]) -> int:
     """Add x(delta(S)) >= 2 for a vertex set S without the root (once per distinct S); returns 0 or 1."""
     if s_mask[root]:
@@ -201,13 +209,13 @@ def solve_tour(
     n_e = len(e_arr)
     rows, n_tri = cover_rows(graph.visible, n_e)
     prob = pulp.LpProblem("closed_walk", pulp.LpMinimize)
-    x = [pulp.LpVariable(f"x{i}", 0, 2, cat=pulp.LpInteger) for i in range(n_e)]
+    x = [_variable(prob, f"x{i}", 2) for i in range(n_e)]
     incident: list[list[int]] = [[] for _ in range(n)]
     for i, (a, b) in enumerate(e_arr):
         incident[a].append(i)
         incident[b].append(i)
     active = [v for v in range(n) if incident[v]]
-    y = {v: pulp.LpVariable(f"y{v}", 0, len(incident[v]), cat=pulp.LpInteger) for v in active}
+    y = {v: _variable(prob, f"y{v}", len(incident[v])) for v in active}
     prob += pulp.lpSum(float(c) * xi for c, xi in zip(costs, x))
     for v in active:
         prob += pulp.lpSum(x[i] for i in incident[v]) == 2 * y[v], f"deg{v}"
@@ -263,14 +271,16 @@ def solve_tour(
             deg = np.bincount(e_arr.ravel(), weights=np.repeat(best, 2), minlength=n)
             for v in active:
                 y[v].setInitialValue(int(deg[v] // 2))
-        solver = pulp.PULP_CBC_CMD(
-            msg=False,
-            timeLimit=max(1, int(np.ceil(remaining))),
-            warmStart=warm,
-            gapRel=gap,
-            threads=threads,
-            options=options,
-        )
+        with warnings.catch_warnings():  # PuLP 3 flags the bundled CBC as deprecated (removed in 4.0)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            solver = pulp.PULP_CBC_CMD(
+                msg=False,
+                timeLimit=max(1, int(np.ceil(remaining))),
+                warmStart=warm,
+                gapRel=gap,
+                threads=threads,
+                options=options,
+            )
         prob.solve(solver)
         status = pulp.LpStatus[prob.status]
         if prob.sol_status not in (pulp.LpSolutionOptimal, pulp.LpSolutionIntegerFeasible):

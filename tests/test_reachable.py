@@ -1,0 +1,67 @@
+"""Reachable coverage: what both cameras can see from the candidate waypoints at any heading."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from mocpp_app.geometry.reachable import heading_offsets, reachable_coverage, waypoint_views
+from mocpp_app.problem import InspectionProblem
+from mocpp_app.settings import ModelSettings
+from tests.conftest import mesh_structure
+
+
+def box_with_hidden_triangle():
+    """A 4 m box on the ground (its bottom face can never be seen from above the base) and a
+    triangle sealed inside it."""
+    box = trimesh.creation.box((4, 4, 4))
+    box.apply_translation((0, 0, 2))
+    box = box.subdivide().subdivide()
+    hidden = trimesh.Trimesh([[-1, -1, 2], [1, -1, 2], [0, 1, 2]], [[0, 1, 2]], process=False)
+    return mesh_structure(trimesh.util.concatenate([box, hidden]), "box")
+
+
+@pytest.fixture(scope="module")
+def box_problem():
+    problem = InspectionProblem(
+        box_with_hidden_triangle(), ModelSettings(resolution=32, volume_scaling=100), engine="raster"
+    )
+    yield problem
+    problem.close()
+
+
+def test_headings_face_the_centre_half_circle():
+    off = np.degrees(heading_offsets(8))
+    assert len(off) == 8 and off.min() > -90 and off.max() < 90
+    assert np.allclose(off, -off[::-1])
+
+
+def test_views_per_point_horizontal_every_heading_down_modulo_90(box_problem):
+    views = waypoint_views(box_problem, box_problem.grid.points[:3], headings=8)
+    horizontal, down = views
+    assert len(horizontal) == 3 * 8 and len(down) == 3 * 4
+    assert np.allclose(horizontal.forward[:, 2], 0.0) and np.allclose(down.forward, [0, 0, -1])
+
+
+def test_bottom_face_and_sealed_triangle_are_unreachable(box_problem, monkeypatch):
+    monkeypatch.setenv("MOCPP_CACHE_DIR", "off")
+    fraction, mask = reachable_coverage(box_problem)
+    s = box_problem.structure
+    tri = s.vertices[s.faces]
+    bottom = np.all(np.abs(tri[:, :, 2]) < 1e-9, axis=1)
+    assert not mask[bottom].any() and not mask[-1]
+    assert mask[~bottom][:-1].all()
+    assert fraction == pytest.approx((98.0 - 16.0 - 2.0) / 98.0)
+    assert reachable_coverage(box_problem)[1] is mask  # memoised on the problem
+
+
+def test_disk_cache_round_trip(box_problem, tmp_path, monkeypatch):
+    monkeypatch.setenv("MOCPP_CACHE_DIR", str(tmp_path))
+    fraction, mask = reachable_coverage(box_problem, headings=4)
+    assert len(list(tmp_path.glob("reachable-*.npy"))) == 1
+    fresh = InspectionProblem(box_problem.structure, box_problem.settings, engine="raster")
+    again, mask2 = reachable_coverage(fresh, headings=4)
+    assert again == fraction and np.array_equal(mask, mask2)
+    assert fresh.visibility._local is None  # loaded, not rendered
+    fresh.close()

@@ -1,0 +1,149 @@
+"""The sampling planner: roadmap, coverage guarantee, closed walk from q0, unreachable f, determinism."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+
+from mocpp_app.planners.base import Termination
+from mocpp_app.planners.sampling import Roadmap, SamplingPlanner, random_start, sweep_values, valid_positions
+from mocpp_app.planners.tour_ip import euler_tour, solve_tour
+from mocpp_app.problem import InspectionProblem
+from mocpp_app.settings import ModelSettings
+from tests.test_reachable import box_with_hidden_triangle
+
+REACHABLE = (98.0 - 16.0 - 2.0) / 98.0  # the box's bottom face and the sealed triangle are never seen
+
+
+@pytest.fixture(scope="module")
+def box_problem():
+    problem = InspectionProblem(box_with_hidden_triangle(), ModelSettings(resolution=32), engine="raster")
+    yield problem
+    problem.close()
+
+
+def run(problem, seed=0, callback=None, termination=None, **params):
+    planner = SamplingPlanner()
+    resolved = planner.resolve_params({"starts": 1, **params})
+    return planner.solve(problem, resolved, seed, termination or Termination(), callback)
+
+
+def test_sweep_values_are_the_published_eleven():
+    assert sweep_values(1.0) == tuple(round(v, 6) for v in np.linspace(0.1, 1.0, 11))
+    assert SamplingPlanner.resolve_params({"f": "0.2,0.5"})["f"] == (0.2, 0.5)
+
+
+def test_random_start_is_outside_the_box_within_ten_metres(box_problem):
+    rng = np.random.default_rng(0)
+    lo, hi = box_problem.structure.bounds
+    for _ in range(5):
+        q = random_start(box_problem, rng)
+        gap = np.linalg.norm(np.maximum(np.maximum(lo - q, q - hi), 0.0))
+        assert 0 < gap <= 10.0 and valid_positions(box_problem, q[None])[0]
+
+
+def test_roadmap_walk_is_closed_from_q0_and_sees_all_the_roadmap_sees(box_problem):
+    q0 = random_start(box_problem, np.random.default_rng(1))
+    roadmap = Roadmap(box_problem, q0, seed=5, k=6)
+    report = roadmap.grow(0.6, epsilon=0.05, attempts=40)
+    assert report.reached and roadmap.coverage() >= 0.6
+    assert valid_positions(box_problem, roadmap.points).all()
+    graph, keep = roadmap.tour_graph(0.1, 1.0, 0.5)
+    assert keep[graph.root] == 0
+    sol = solve_tour(graph, time_limit=20)
+    seq = euler_tour(graph.positions, graph.edges, sol.counts, graph.root)
+    assert seq[0] == seq[-1] == graph.root
+    pts = graph.positions[seq]
+    assert np.allclose(pts[0], q0) and np.allclose(pts[-1], q0)
+    ev = box_problem.evaluate(pts)
+    assert ev.collisions == 0
+    assert not (roadmap.observed() & ~ev.covered).any()  # every triangle the roadmap sees, the walk sees
+    assert 1.0 - ev.coverage_score >= 0.6
+
+
+def test_planner_guarantees_each_f_and_reports_per_f(box_problem):
+    seen = []
+    result = run(box_problem, f="0.3,0.6", callback=seen.append)
+    assert len(result.plans) == 2 and len(seen) == 2
+    assert [p.generation for p in seen] == [1, 2] and seen[-1].fraction == 1.0
+    for plan, rep in zip(result.plans, result.extra["per_f"]):
+        assert rep["reachable"] and 1.0 - plan.coverage_score >= rep["f"]
+        assert rep["achieved_coverage"] >= rep["roadmap_coverage"] - 1e-9
+        assert plan.collisions == 0 and np.allclose(plan.waypoints[0], plan.waypoints[-1])
+        assert np.allclose(plan.waypoints[0], rep["q0"], atol=1e-3)
+        for key in ("roadmap_vertices", "roadmap_edges", "ip_variables", "ip_constraints", "solve_s"):
+            assert rep[key] >= 0
+    assert result.extra["unreachable"] == []
+
+
+def test_unreachable_f_ends_with_a_clear_message(box_problem):
+    result = run(box_problem, f="0.95", missing_attempts=12, epsilon=0.4)
+    (rep,) = result.extra["per_f"]
+    assert not rep["reachable"]
+    assert "unreachable" in rep["message"] and "0.95" in rep["message"]
+    assert result.extra["unreachable"] == [rep["message"]]
+    # the sealed triangle is never seen; the bottom face only at a few rasterised silhouette pixels
+    assert rep["roadmap_coverage"] < REACHABLE + 0.1 < 0.95
+    assert len(result.plans) == 1  # still the best walk over what the roadmap sees
+
+
+def test_same_seed_same_plans_other_seed_other_plans(box_problem):
+    a = run(box_problem, seed=3, f="0.5")
+    b = run(box_problem, seed=3, f="0.5")
+    c = run(box_problem, seed=4, f="0.5")
+    assert np.array_equal(a.plans[0].waypoints, b.plans[0].waypoints)
+    assert a.plans[0].energy == b.plans[0].energy
+    assert not np.array_equal(a.plans[0].waypoints[0], c.plans[0].waypoints[0])
+
+
+def test_cancel_between_plans(box_problem):
+    term = Termination(cancel=threading.Event())
+    result = run(box_problem, f="0.2,0.4,0.6", termination=term, callback=lambda p: term.cancel.set())
+    assert len(result.plans) == 1 and result.cancelled
+
+
+def test_given_start_is_used_and_an_invalid_one_rejected(box_problem):
+    from mocpp_app.errors import MocppError
+
+    result = run(box_problem, f="0.3", start="6,0,2")
+    assert np.allclose(result.plans[0].waypoints[0], [6, 0, 2])
+    with pytest.raises(MocppError):
+        run(box_problem, f="0.3", start="0,0,2")  # inside the box
+
+
+def test_mocpp_plan_sampling_end_to_end(tmp_path):
+    out = tmp_path / "run.json"
+    cmd = [
+        sys.executable,
+        "-m",
+        "mocpp_app",
+        "plan",
+        "--structure",
+        "sphere",
+        "--planner",
+        "sampling",
+        "--f",
+        "0.2,0.4",
+        "--starts",
+        "1",
+        "--resolution",
+        "32",
+        "--workers",
+        "1",
+        "--quiet",
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    run_doc = json.loads(out.read_text())
+    assert run_doc["planner"]["name"] == "sampling" and len(run_doc["plans"]) == 2
+    assert any(p["nondominated"] for p in run_doc["plans"])
+    assert [r["f"] for r in run_doc["extra"]["per_f"]] == [0.2, 0.4]
+    for plan, rep in zip(run_doc["plans"], run_doc["extra"]["per_f"]):
+        assert 1.0 - plan["coverage_score"] >= rep["f"]
