@@ -42,8 +42,8 @@ def run_traces(run_index: int, entry: RunEntry) -> list[go.Scatter]:
         pop_ids = [-1] * len(pop)
     return [
         go.Scatter(
-            x=pop[:, 0],
-            y=pop[:, 1],
+            x=pop[:, 0].tolist(),  # plain lists: no binary-encoded arrays in the page
+            y=pop[:, 1].tolist(),
             mode="markers",
             name=f"{label} population",
             legendgroup=entry.key,
@@ -53,8 +53,8 @@ def run_traces(run_index: int, entry: RunEntry) -> list[go.Scatter]:
             hovertemplate="coverage %{x:.3f}<br>energy %{y:.1f}<extra></extra>",
         ),
         go.Scatter(
-            x=front[:, 0],
-            y=front[:, 1],
+            x=front[:, 0].tolist(),
+            y=front[:, 1].tolist(),
             mode="lines+markers",
             name=label,
             legendgroup=entry.key,

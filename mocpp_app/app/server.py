@@ -120,7 +120,7 @@ class Workbench:
             self.open_btn = gui.add_button("Open session", icon=viser.Icon.FOLDER_OPEN)
             self.open_btn.on_click(self._on_open_session)
             self.sessions_md = gui.add_markdown(f"folder: `{self.state.sessions.root}`")
-        self.chart = gui.add_plotly(go.Figure(), aspect=0.75)
+        self.chart = gui.add_plotly(go.Figure(), aspect=0.75, config={"displayModeBar": False})
         with gui.add_folder("Inspect"):
             self.step_slider = gui.add_slider("front plan", min=0, max=1, step=1, initial_value=0)
             self.step_slider.on_update(self._on_slider)

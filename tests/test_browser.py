@@ -1,0 +1,297 @@
+"""The workbench in a real browser (Debian Chromium through Playwright, software WebGL).
+
+One server (sphere, 64 px cameras) and one browser for the module; the tests run in order: the page
+renders, a short NSGA-II run streams fronts (and survives a reload), a click on a front point in the
+chart renders that plan, export downloads a plan whose scores `evaluate` reproduces, a second run
+overlays for comparison, a bad upload shows its error while the server keeps serving.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = shutil.which("chromium")
+SHOTS = Path(__file__).resolve().parents[1] / "docs" / "screenshots"
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+NSGA = {"generations": 120, "pop_size": 12, "seeded": False}
+
+# Records every distinct front the chart shows (x values of its first lines+markers trace).
+RECORD_FRONTS = """() => {
+  window.__fronts = [];
+  setInterval(() => {
+    const el = document.querySelector('.js-plotly-plot');
+    if (!el || !el.data) return;
+    const tr = el.data.find(t => t.mode === 'lines+markers');
+    if (!tr || !tr.x || !tr.x.length) return;
+    const key = JSON.stringify([Array.from(tr.x), Array.from(tr.y)]);
+    if (window.__fronts[window.__fronts.length - 1] !== key) window.__fronts.push(key);
+  }, 50);
+}"""
+
+# Screen position of point `p` of the `k`-th lines+markers trace, after scrolling the chart into view.
+POINT_XY = """([k, p]) => {
+  const el = document.querySelector('.js-plotly-plot');
+  el.scrollIntoView({block: 'center'});
+  const traces = el.data.map((t, i) => [t, i]).filter(([t]) => t.mode === 'lines+markers');
+  const tr = traces[k][0];
+  const fl = el._fullLayout, r = el.getBoundingClientRect();
+  return [r.left + fl._size.l + fl.xaxis.l2p(tr.x[p]), r.top + fl._size.t + fl.yaxis.l2p(tr.y[p]),
+          tr.x.length, tr.customdata[p]];
+}"""
+
+
+# Screen position of data coordinates (coverage, energy) in the chart.
+DATA_XY = """([cx, cy]) => {
+  const el = document.querySelector('.js-plotly-plot');
+  const fl = el._fullLayout, r = el.getBoundingClientRect();
+  return [r.left + fl._size.l + fl.xaxis.l2p(cx), r.top + fl._size.t + fl.yaxis.l2p(cy)];
+}"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait(cond, timeout: float = 60.0, step: float = 0.02) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(step)
+    raise AssertionError("timed out")
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    if CHROMIUM is None:
+        pytest.skip("Debian chromium is not installed")
+    from mocpp_app.app.server import Workbench
+    from mocpp_app.planners import load_planners
+    from mocpp_app.settings import ModelSettings
+
+    if not {"nsga2", "circling"} <= set(load_planners()):
+        pytest.skip("nsga2 and circling planners are needed")
+    wb = Workbench(
+        "sphere",
+        host="127.0.0.1",
+        port=_free_port(),
+        sessions=tmp_path_factory.mktemp("sessions"),
+        settings=ModelSettings(resolution=64),
+        verbose=False,
+    )
+    wait(lambda: wb.state.problem is not None)
+    yield wb
+    wb.stop()
+
+
+@pytest.fixture(scope="module")
+def page(bench, tmp_path_factory):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        ctx = pw.chromium.launch_persistent_context(
+            user_data_dir=str(tmp_path_factory.mktemp("chromium")),
+            executable_path=CHROMIUM,
+            headless=True,
+            args=FLAGS,
+            accept_downloads=True,
+            viewport={"width": 1400, "height": 900},
+        )
+        pg = ctx.new_page()
+        pg.set_default_timeout(90000)  # software WebGL on a shared, busy CI machine is slow
+        open_page(pg, bench)
+        yield pg
+        ctx.close()
+
+
+def open_page(pg, bench) -> None:
+    pg.goto(bench.url())
+    pg.wait_for_selector("canvas")
+    pg.wait_for_selector(".js-plotly-plot")
+    pg.get_by_text("waypoints", exact=False).first.wait_for()
+    pg.evaluate(RECORD_FRONTS)
+    time.sleep(1.0)  # let the software renderer draw the mesh
+
+
+def click_point(pg, x: float, y: float) -> float:
+    """Hover first (plotly's click uses the hover data), then click where the point is drawn."""
+    pg.mouse.move(x - 3, y - 3)
+    pg.mouse.move(x, y)
+    try:
+        pg.wait_for_selector(".js-plotly-plot .hoverlayer .hovertext", timeout=15000)
+    except Exception:  # keep going: the click itself may still land; leave evidence
+        hit = pg.evaluate(f"() => document.elementFromPoint({x}, {y})?.outerHTML.slice(0, 160)")
+        print(f"\nno hover label at ({x:.0f}, {y:.0f}); element there: {hit}")
+        pg.screenshot(path="/tmp/mocpp-no-hover.png")
+    t0 = time.perf_counter()
+    pg.mouse.click(x, y)
+    return t0
+
+
+def canvas_pixels(pg) -> np.ndarray:
+    from io import BytesIO
+
+    from PIL import Image
+
+    box = pg.locator("canvas").first.bounding_box()
+    png = pg.screenshot(clip={"x": box["x"], "y": box["y"], "width": 900, "height": box["height"]})
+    return np.asarray(Image.open(BytesIO(png)).convert("RGB"), dtype=np.int16)
+
+
+def test_page_renders_canvas(page, bench):
+    box = page.locator("canvas").first.bounding_box()
+    assert box["width"] > 300 and box["height"] > 300
+    assert page.get_by_text(f"{bench.state.problem.grid.count} waypoints").count() >= 1
+    pixels = canvas_pixels(page)
+    assert pixels.std() > 5  # something was drawn, not a blank canvas
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SHOTS / "workbench-structure.png"))
+
+
+def test_run_streams_fronts_and_survives_reload(page, bench):
+    bench.planner_dd.value = "nsga2"
+    for name, value in NSGA.items():
+        bench.planner_controls.handles["nsga2"][name].value = value
+    page.get_by_role("tab", name="Run").click()
+    page.get_by_role("button", name="Start").click()
+    wait(lambda: bench.state.running(), timeout=10)
+    entry = bench.state.running()[0]
+    wait(lambda: entry.updates >= 3, timeout=60)
+    page.wait_for_function("window.__fronts.length >= 2", timeout=90000)
+    streamed = page.evaluate("window.__fronts.length")
+
+    page.reload()  # the run lives in the server: the new page shows it still going
+    open_page(page, bench)
+    page.get_by_role("tab", name="Run").click()
+    if entry.active:
+        page.get_by_text(entry.key, exact=False).first.wait_for()
+        page.get_by_text("running", exact=False).first.wait_for()
+    wait(lambda: not entry.active, timeout=120)
+    assert entry.status == "finished", entry.error
+    page.get_by_text("finished", exact=False).first.wait_for()
+    after_reload = page.evaluate("window.__fronts.length")
+    print(f"\ndistinct fronts drawn in the page: {streamed} before the reload, {after_reload} after it")
+    assert bench.publisher.sent >= 3
+
+
+def test_click_front_point_renders_plan(page, bench):
+    entry = bench.state.latest_run()
+    page.get_by_role("tab", name="Structure").click()
+    time.sleep(0.8)  # chart re-sent with the finished front
+    n = page.evaluate(POINT_XY, [0, 0])[2]
+    assert n >= 1
+    before = canvas_pixels(page)
+    latencies = []
+    for p in sorted({n // 2, n - 1, 0}):
+        x, y, _, custom = page.evaluate(POINT_XY, [0, p])
+        seq = bench.state.selection.seq if bench.state.selection else 0
+        t0 = click_point(page, x, y)
+        wait(lambda s=seq: bench.state.selection is not None and bench.state.selection.seq > s, timeout=30)
+        sel = bench.state.selection
+        wait(lambda s=sel: bench.scene.rendered_selection == s.seq, timeout=30)
+        server_ms = 1000 * (time.perf_counter() - t0)
+        page.get_by_text(f"plan {sel.plan_id} of", exact=False).first.wait_for()
+        page_ms = 1000 * (time.perf_counter() - t0)
+        latencies.append((server_ms, page_ms, bench.last_selection_ms))
+        assert sel.run_key == entry.key and sel.plan["nondominated"]
+        # plotly picks the point nearest the pointer: the plan drawn sits where we clicked
+        sx, sy = page.evaluate(DATA_XY, [sel.plan["coverage_score"], sel.plan["energy"]])
+        assert abs(sx - x) < 10 and abs(sy - y) < 10, (custom, sel.plan_id)
+        assert sel.covered is not None
+    time.sleep(1.0)
+    after = canvas_pixels(page)
+    changed = np.abs(after - before).sum(axis=2) > 30
+    assert changed.mean() > 0.002, "the plan did not change the 3D view"
+    page.screenshot(path=str(SHOTS / "workbench-inspect.png"))
+    print("\nclick -> plan drawn (scene sent) / scores visible in the page / python-side share, ms:")
+    for s, pg, py in latencies:
+        print(f"  {s:.0f} / {pg:.0f} / {py:.0f}")
+    assert max(pg for _, pg, _ in latencies) < 15000  # generous: CI machines are shared
+
+
+def test_export_plan_scores_match_evaluate(page, bench, tmp_path):
+    from mocpp_app.geometry.structure import load_structure
+    from mocpp_app.problem import InspectionProblem
+    from mocpp_app.runs import waypoints_from_json
+    from mocpp_app.settings import ModelSettings
+
+    with page.expect_download() as info:
+        page.get_by_role("button", name="Download plan").click()
+    path = tmp_path / "plan.json"
+    info.value.save_as(path)
+    doc = json.loads(path.read_text())
+    assert doc["format"] == "mocpp-plan/1"
+    with InspectionProblem(load_structure("sphere"), ModelSettings.from_dict(doc["settings"])) as prob:
+        ev = prob.evaluate(waypoints_from_json(doc))
+    assert doc["coverage_score"] == pytest.approx(ev.coverage_score, abs=1e-6)
+    assert doc["energy"] == pytest.approx(ev.energy, abs=1e-6)
+    assert doc["collisions"] == ev.collisions
+
+    with page.expect_download() as info:
+        page.get_by_role("button", name="Download run file").click()
+    run_path = tmp_path / "run.json"
+    info.value.save_as(run_path)
+    run = json.loads(run_path.read_text())
+    assert run["format"] == "mocpp-run/1" and run["plans"]
+
+
+def test_compare_two_runs_and_inspect_the_second(page, bench):
+    first = bench.state.latest_run()
+    bench.planner_dd.value = "circling"
+    page.get_by_role("tab", name="Run").click()
+    page.get_by_role("button", name="Start").click()
+    wait(lambda: bench.state.latest_run() is not first, timeout=10)
+    second = bench.state.latest_run()
+    wait(lambda: not second.active, timeout=120)
+    assert second.status == "finished", second.error
+    page.get_by_role("tab", name="Structure").click()
+    page.wait_for_function(
+        "document.querySelector('.js-plotly-plot').data.filter(t => t.mode === 'lines+markers').length >= 2"
+    )
+    x, y, _, custom = page.evaluate(POINT_XY, [1, 0])
+    click_point(page, x, y)
+    wait(lambda: bench.state.selection.run_key == second.key, timeout=30)
+    wait(lambda: bench.scene.rendered_selection == bench.state.selection.seq, timeout=30)
+    sel = bench.state.selection
+    sx, sy = page.evaluate(DATA_XY, [sel.plan["coverage_score"], sel.plan["energy"]])
+    assert abs(sx - x) < 10 and abs(sy - y) < 10, (custom, sel.plan_id)
+    rows, _ = bench.state.comparison_rows()
+    assert {r["key"] for r in rows} == {first.key, second.key}
+    page.get_by_text("hypervolume reference point", exact=False).first.scroll_into_view_if_needed()
+    time.sleep(0.8)
+    page.screenshot(path=str(SHOTS / "workbench-compare.png"))
+    page.get_by_role("tab", name="Sessions").click()
+    page.get_by_text("2 session(s)", exact=False).first.wait_for()
+
+
+def test_bad_upload_shows_error_and_server_keeps_serving(page, bench, tmp_path):
+    bad = tmp_path / "broken.stl"
+    bad.write_bytes(b"solid nothing\nthis is not an stl\n")
+    page.get_by_role("tab", name="Structure").click()
+    page.locator("input[type=file]").first.set_input_files(str(bad))
+    page.get_by_text("broken.stl:", exact=False).first.wait_for()
+    assert bench.state.structure.name == "sphere"
+    page.reload()
+    open_page(page, bench)
+    assert page.get_by_text("broken.stl:", exact=False).count() >= 1  # the error is server state too
+    assert page.get_by_text(f"{bench.state.problem.grid.count} waypoints").count() >= 1
