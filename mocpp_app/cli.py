@@ -11,8 +11,16 @@ from mocpp_app import __version__, commands
 from mocpp_app.errors import MocppError
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """Usage mistakes end like every other bad input: one line on stderr, exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        print(f"mocpp: error: {message} (see '{self.prog} --help')", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mocpp", description="Multiobjective inspection planning.")
+    parser = OneLineErrorParser(prog="mocpp", description="Multiobjective inspection planning.")
     parser.add_argument("--version", action="version", version=f"mocpp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):

@@ -68,3 +68,15 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
         lines = out.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("mocpp: error:"), (case, out.stderr)
         assert "Traceback" not in out.stderr
+
+
+def test_usage_mistakes_are_one_line_too(capsys):
+    from mocpp_app.cli import main
+
+    for case in (["grid", "--structure", "sphere", "--pad", "abc"], ["plan", "--planner", "nope"], ["nope"]):
+        try:
+            code = main(case)
+        except SystemExit as exc:
+            code = exc.code
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and len(err.splitlines()) == 1 and err.startswith("mocpp: error:"), (case, err)
