@@ -147,3 +147,17 @@ def test_mocpp_plan_sampling_end_to_end(tmp_path):
     assert [r["f"] for r in run_doc["extra"]["per_f"]] == [0.2, 0.4]
     for plan, rep in zip(run_doc["plans"], run_doc["extra"]["per_f"]):
         assert 1.0 - plan["coverage_score"] >= rep["f"]
+
+
+def test_shortcut_drops_only_redundant_waypoints(box_problem):
+    from mocpp_app.planners.sampling import shortcut_walk
+    from mocpp_app.planners.tour_ip import TourGraph
+
+    # root 0 -> 1 -> 2 -> 1 -> 0 around the box's +x side; 1-2 sees nothing (a useless spur),
+    # 0-1 sees triangle 5 (traversed twice, so each traversal alone is redundant but not both).
+    pos = np.array([[6.0, -3.0, 2.0], [6.0, 3.0, 2.0], [6.0, 3.0, 6.0]])
+    edges = np.array([[0, 1], [1, 2]])
+    vis = [np.array([5]), np.zeros(0, dtype=np.int64)]
+    graph = TourGraph(pos, edges, np.ones(2), vis, root=0)
+    out = shortcut_walk(box_problem, graph, [0, 1, 2, 1, 0])
+    assert np.allclose(out, pos[[0, 1, 0]])  # the spur is gone, triangle 5 still seen on 0-1

@@ -410,6 +410,69 @@ class Roadmap:
         return graph, keep
 
 
+def shortcut_walk(problem, graph: TourGraph, seq: list[int]) -> np.ndarray:
+    """Straighten the Euler tour without losing any observation: drop an interior waypoint b of
+    a -> b -> c when the triangles seen on a-b and b-c are all seen elsewhere on the walk and the
+    straight a-c is collision-free (its own observations only add). Greedy by energy saved; a spur
+    a -> b -> a whose edge is redundant disappears entirely. Keeps start and end at the root."""
+    from mocpp_app.energy import path_energy
+
+    edge_of = {}
+    for i, (a, b) in enumerate(graph.edges):
+        edge_of[(int(a), int(b))] = edge_of[(int(b), int(a))] = i
+    pts = [graph.positions[v] for v in seq]
+    vis: list[np.ndarray] = [graph.visible[edge_of[(a, b)]] for a, b in zip(seq[:-1], seq[1:])]
+    count = np.zeros(problem.structure.triangles, dtype=np.int64)
+    for v in vis:
+        count[v] += 1
+    s = problem.settings
+
+    def energy(window: list[np.ndarray]) -> float:
+        return path_energy(np.array(window), s.w_trans, s.w_rot)
+
+    improved = True
+    while improved and len(pts) > 3:
+        improved = False
+        cands = []
+        for i in range(1, len(pts) - 1):
+            inside = np.concatenate([vis[i - 1], vis[i]])
+            if len(inside):
+                need = np.bincount(inside, minlength=0)
+                ids = np.flatnonzero(need)
+                if np.any(count[ids] <= need[ids]):
+                    continue
+            lo, hi = max(i - 2, 0), min(i + 3, len(pts))
+            before = energy(pts[lo:hi])
+            window = pts[lo:i] + pts[i + 1 : hi]
+            spur = np.allclose(pts[i - 1], pts[i + 1])
+            if spur:
+                window = pts[lo:i] + pts[i + 2 : hi]
+            saved = before - energy(window)
+            if saved > 1e-9:
+                cands.append((saved, i, spur))
+        if not cands:
+            break
+        cands.sort(key=lambda t: -t[0])
+        a = np.array([pts[i - 1] for _, i, sp in cands if not sp]).reshape(-1, 3)
+        c = np.array([pts[i + 1] for _, i, sp in cands if not sp]).reshape(-1, 3)
+        clear = iter(problem.distance.segments_clear(a, c, s.safety_buffer) if len(a) else [])
+        ok = {i: (True if sp else bool(next(clear))) for _, i, sp in cands}
+        for _, i, spur in cands:
+            if not ok[i] or (spur and (i + 1 >= len(pts) - 1)):
+                continue
+            for v in (vis[i - 1], vis[i]):
+                count[v] -= 1
+            if spur:  # a -> b -> a: drop b and the second a
+                del pts[i : i + 2]
+                del vis[i - 1 : i + 1]
+            else:
+                del pts[i]
+                vis[i - 1 : i + 1] = [np.zeros(0, dtype=np.int64)]  # the new edge: counted as seeing nothing
+            improved = True
+            break  # indices moved: re-rank
+    return np.array(pts)
+
+
 def _hypervolume(problem, front: np.ndarray) -> float:
     """The front's hypervolume at the structure's reference point (0 if that is unavailable)."""
     try:
@@ -438,6 +501,7 @@ class SamplingPlanner(Planner):
         Param("max_samples", 8192, "Sobol samples per start before giving up", 16, 1 << 20),
         Param("batch", 32, "samples whose edges are computed together (parallel)", 1, 4096),
         Param("turn_cost", 0.5, "IP turn-cost estimate per traversal, in units of w_rot", 0.0, 2.0),
+        Param("shortcut", True, "drop waypoints whose edges only see what the rest of the walk sees"),
         Param("ip_time_limit", 10.0, "seconds per integer program (best walk kept)", 0.5, 3600.0),
     )
     progress_properties = ("generation", "evaluations", "hypervolume", "fraction")
@@ -532,6 +596,8 @@ class SamplingPlanner(Planner):
                 sol = solve_tour(graph, params["ip_time_limit"])
                 seq = euler_tour(graph.positions, graph.edges, sol.counts, graph.root)
                 pts = graph.positions[seq]
+                if params["shortcut"]:
+                    pts = shortcut_walk(problem, graph, seq)
                 ev = problem.evaluate(pts)
                 evaluations += 1
                 plans.append(PlanRecord(pts, None, ev.coverage_score, ev.energy, ev.collisions))
