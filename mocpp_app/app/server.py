@@ -430,7 +430,7 @@ class Workbench:
         def job() -> None:
             name, doc = self.state.export_plan()
             if client is not None:
-                client.send_file_download(name, json.dumps(doc, indent=1).encode())
+                client.send_file_download(name, json.dumps(doc, indent=1).encode(), save_immediately=True)
 
         self.executor.submit(self._guarded, job)
 
@@ -440,7 +440,9 @@ class Workbench:
         def job() -> None:
             name, run = self.state.export_run()
             if client is not None:
-                client.send_file_download(name, json.dumps(run, separators=(",", ":")).encode())
+                client.send_file_download(
+                    name, json.dumps(run, separators=(",", ":")).encode(), save_immediately=True
+                )
 
         self.executor.submit(self._guarded, job)
 
