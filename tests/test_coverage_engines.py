@@ -122,3 +122,20 @@ def test_views_of_an_edge_are_the_same_both_ways(sphere):
 def test_mesh_structure_helper_keeps_faces():
     s = mesh_structure(plane_mesh(1.0, 1.0, 2))
     assert s.triangles == 8
+
+
+def test_two_raster_engines_in_one_process_do_not_disturb_each_other(sphere):
+    views = edge_views(
+        np.array([14.0, 0, 10]),
+        np.array([12.0, 8, 12]),
+        ModelSettings(resolution=64).cameras(),
+        sphere.centre,
+        2.0,
+    )
+    first = make_engine("raster", sphere.vertices, sphere.faces)
+    expected = first.visible(views)
+    box = trimesh.creation.box(extents=(1, 1, 1))
+    second = make_engine("raster", box.vertices, box.faces)  # its context becomes current on creation
+    assert np.array_equal(first.visible(views), expected)
+    assert len(second.visible(look_along_x(CameraSpec("h", 0.0, resolution=32), eyes=((-3.0, 0, 0),)))) > 0
+    assert np.array_equal(first.visible(views), expected)

@@ -146,6 +146,11 @@ class RasterEngine:
         return np.flatnonzero(ok)
 
     def visible(self, views: list[CameraViews]) -> np.ndarray:
+        # Several engines (contexts) can live in one process: make ours current first.
+        with self.ctx:
+            return self._visible(views)
+
+    def _visible(self, views: list[CameraViews]) -> np.ndarray:
         import moderngl
 
         ctx = self.ctx

@@ -1,7 +1,8 @@
-"""Computes edges' visible sets, in this process or in a pool of worker processes.
+"""Computes visible sets of camera-view groups (an edge's snapshots, a waypoint's headings), in this
+process or in a pool of worker processes.
 
-Each worker builds its own engine (and GL context) once; the parent sends only edge end points
-and gets back sorted uint32 ID arrays. moderngl holds the GIL, so processes are how both cores work.
+Each worker builds its own engine (and GL context) once; the parent sends camera poses and gets back
+sorted uint32 ID arrays. moderngl holds the GIL, so processes are how both cores work.
 """
 
 from __future__ import annotations
@@ -15,30 +16,27 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from mocpp_app.coverage.engine import CoverageEngine, make_engine
-from mocpp_app.coverage.views import edge_views
+from mocpp_app.coverage.views import CameraViews, edge_views
 from mocpp_app.settings import ModelSettings
 
+ViewGroup = list[CameraViews]  # everything one visible set is the union over
 _worker: dict = {}
 
 
-def _init_worker(vertices, faces, settings_dict, engine_name, centre) -> None:
+def _init_worker(vertices: np.ndarray, faces: np.ndarray, engine_name: str) -> None:
     # Ctrl-C reaches the whole process group: the parent cancels cleanly, workers must not die mid-batch.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _worker["engine"] = make_engine(engine_name, vertices, faces)
-    _worker["settings"] = ModelSettings.from_dict(settings_dict)
-    _worker["centre"] = centre
 
 
-def _visible_sets(engine: CoverageEngine, settings: ModelSettings, centre, edges) -> list[np.ndarray]:
-    cams = settings.cameras()
-    return [engine.visible(edge_views(a, b, cams, centre, settings.snapshot_spacing)) for a, b in edges]
-
-
-def _work(edges) -> tuple[list[np.ndarray], int]:
-    engine = _worker["engine"]
+def _render(engine: CoverageEngine, groups: list[ViewGroup]) -> tuple[list[np.ndarray], int]:
     before = engine.frames_rendered
-    out = _visible_sets(engine, _worker["settings"], _worker["centre"], edges)
-    return out, engine.frames_rendered - before
+    sets = [engine.visible(g) for g in groups]
+    return sets, engine.frames_rendered - before
+
+
+def _work(groups: list[ViewGroup]) -> tuple[list[np.ndarray], int]:
+    return _render(_worker["engine"], groups)
 
 
 def default_workers() -> int:
@@ -46,7 +44,7 @@ def default_workers() -> int:
 
 
 class VisibilityService:
-    """Visible sets of edges; `workers` > 1 uses a spawn-started process pool (made on first use)."""
+    """Visible sets; `workers` > 1 uses a spawn-started process pool (made on first use, reused)."""
 
     def __init__(
         self,
@@ -57,7 +55,7 @@ class VisibilityService:
         engine: str = "auto",
         workers: int = 1,
     ) -> None:
-        self._args = (vertices, faces, settings.to_dict(), engine, np.asarray(centre, dtype=np.float64))
+        self._mesh = (vertices, faces)
         self.settings = settings
         self.centre = np.asarray(centre, dtype=np.float64)
         self.engine_name = engine
@@ -71,32 +69,41 @@ class VisibilityService:
     @property
     def engine(self) -> CoverageEngine:
         if self._local is None:
-            self._local = make_engine(self.engine_name, self._args[0], self._args[1])
+            self._local = make_engine(self.engine_name, *self._mesh)
         return self._local
 
     def compute(self, edges: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+        """Visible set of each edge: the union over its snapshots of both cameras."""
+        s = self.settings
+        groups = [edge_views(a, b, s.cameras(), self.centre, s.snapshot_spacing) for a, b in edges]
+        out = self.visible_sets(groups)
+        self.edges_computed += len(edges)
+        return out
+
+    def visible_sets(self, groups: list[ViewGroup]) -> list[np.ndarray]:
+        """Visible set of each group of views, spread over the worker processes."""
         t0 = time.perf_counter()
-        if not edges:
+        if not groups:
             return []
-        if self.workers == 1 or len(edges) < 2 * self.workers:
-            before = self.engine.frames_rendered
-            out = _visible_sets(self.engine, self.settings, self.centre, edges)
-            self.frames_rendered += self.engine.frames_rendered - before
+        if self.workers == 1 or len(groups) < 2 * self.workers:
+            out, frames = _render(self.engine, groups)
         else:
             if self._pool is None:
                 ctx = multiprocessing.get_context("spawn")  # never fork a process holding a GL context
-                self._pool = ProcessPoolExecutor(self.workers, ctx, _init_worker, self._args)
-            # Interleave so both workers get a similar mix of long and short edges.
-            n = min(len(edges), self.workers * 4)
-            parts = [edges[i::n] for i in range(n)]
-            results = list(self._pool.map(_work, parts))
-            out: list[np.ndarray] = [None] * len(edges)  # type: ignore[list-item]
-            for i, (sets, frames) in enumerate(results):
+                self._pool = ProcessPoolExecutor(
+                    self.workers, ctx, _init_worker, (*self._mesh, self.engine_name)
+                )
+            # Interleave so every worker gets a similar mix of long and short groups.
+            n = min(len(groups), self.workers * 4)
+            results = list(self._pool.map(_work, [groups[i::n] for i in range(n)]))
+            out = [None] * len(groups)
+            frames = 0
+            for i, (sets, f) in enumerate(results):
                 out[i::n] = sets
-                self.frames_rendered += frames
-        self.edges_computed += len(edges)
+                frames += f
+        self.frames_rendered += frames
         self.seconds += time.perf_counter() - t0
-        return out
+        return out  # type: ignore[return-value]
 
     def close(self) -> None:
         if self._pool is not None:

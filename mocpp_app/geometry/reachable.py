@@ -13,15 +13,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing
 import os
 import weakref
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from mocpp_app.coverage import service
 from mocpp_app.coverage.views import CameraViews, camera_axes
 
 _memo: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -72,10 +69,6 @@ def _chunks(views: list[CameraViews], size: int) -> list[list[CameraViews]]:
                 [CameraViews(v.camera, v.eyes[s : s + size], v.forward[s : s + size], v.up[s : s + size])]
             )
     return parts
-
-
-def _work(part: list[CameraViews]) -> np.ndarray:
-    return service._worker["engine"].visible(part)
 
 
 def _key(problem, headings: int) -> str:
@@ -134,21 +127,7 @@ def _compute(problem, headings: int) -> np.ndarray:
     views = waypoint_views(problem, problem.grid.points, headings)
     mask = np.zeros(problem.structure.triangles, dtype=bool)
     vis = problem.visibility
-    workers = vis.workers
-    if workers <= 1:
-        for part in _chunks(views, 256):
-            mask[vis.engine.visible(part)] = True
-        return mask
-    parts = _chunks(views, max(16, int(np.ceil(sum(len(v) for v in views) / (4 * workers)))))
-    ctx = multiprocessing.get_context("spawn")  # never fork a process holding a GL context
-    args = (
-        problem.structure.vertices,
-        problem.structure.faces,
-        problem.settings.to_dict(),
-        vis.engine_name,
-        np.asarray(problem.structure.centre, dtype=np.float64),
-    )
-    with ProcessPoolExecutor(workers, ctx, service._init_worker, args) as pool:
-        for ids in pool.map(_work, parts):
-            mask[ids] = True
+    size = 256 if vis.workers <= 1 else max(16, int(np.ceil(sum(len(v) for v in views) / (4 * vis.workers))))
+    for ids in vis.visible_sets(_chunks(views, size)):
+        mask[ids] = True
     return mask
