@@ -8,6 +8,7 @@ overlays for comparison, a bad upload shows its error while the server keeps ser
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import socket
@@ -148,6 +149,13 @@ def click_point(pg, x: float, y: float) -> float:
     return t0
 
 
+def dismiss_notifications(pg) -> None:
+    """Close the 'software WebGL' notice so it does not cover the screenshots."""
+    for button in pg.locator(".mantine-Notification-root button").all():
+        with contextlib.suppress(Exception):  # already gone
+            button.click(timeout=2000)
+
+
 def canvas_pixels(pg) -> np.ndarray:
     from io import BytesIO
 
@@ -165,6 +173,8 @@ def test_page_renders_canvas(page, bench):
     pixels = canvas_pixels(page)
     assert pixels.std() > 5  # something was drawn, not a blank canvas
     SHOTS.mkdir(parents=True, exist_ok=True)
+    dismiss_notifications(page)
+    time.sleep(0.5)
     page.screenshot(path=str(SHOTS / "workbench-structure.png"))
 
 
@@ -202,7 +212,7 @@ def test_click_front_point_renders_plan(page, bench):
     assert n >= 1
     before = canvas_pixels(page)
     latencies = []
-    for p in sorted({n // 2, n - 1, 0}):
+    for p in dict.fromkeys([0, n - 1, n // 2]):  # the middle plan last: it is the screenshot
         x, y, _, custom = page.evaluate(POINT_XY, [0, p])
         seq = bench.state.selection.seq if bench.state.selection else 0
         t0 = click_point(page, x, y)
@@ -220,6 +230,9 @@ def test_click_front_point_renders_plan(page, bench):
         assert sel.covered is not None
     time.sleep(1.0)
     after = canvas_pixels(page)
+    bench.grid_cb.value = False  # the screenshots show the plan without the grid's points
+    dismiss_notifications(page)
+    time.sleep(1.0)
     changed = np.abs(after - before).sum(axis=2) > 30
     assert changed.mean() > 0.002, "the plan did not change the 3D view"
     page.screenshot(path=str(SHOTS / "workbench-inspect.png"))
@@ -277,6 +290,7 @@ def test_compare_two_runs_and_inspect_the_second(page, bench):
     assert abs(sx - x) < 10 and abs(sy - y) < 10, (custom, sel.plan_id)
     rows, _ = bench.state.comparison_rows()
     assert {r["key"] for r in rows} == {first.key, second.key}
+    dismiss_notifications(page)
     page.get_by_text("hypervolume reference point", exact=False).first.scroll_into_view_if_needed()
     time.sleep(0.8)
     page.screenshot(path=str(SHOTS / "workbench-compare.png"))

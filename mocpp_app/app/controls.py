@@ -109,5 +109,7 @@ class PlannerControls:
             v = self.handles[name][p.name].value
             if p.choices is not None:
                 v = next((c for c in p.choices if str(c) == v), v)
+            elif p.kind is tuple and isinstance(v, str):
+                v = tuple(x for x in (s.strip() for s in v.split(",")) if x)  # "" is the empty tuple
             out[p.name] = v
         return out

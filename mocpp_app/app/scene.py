@@ -169,15 +169,15 @@ class SceneView:
                     "/plan/headings",
                     arrows,
                     HEADING,
-                    shaft_radius=0.04 * r,
-                    head_radius=0.12 * r,
-                    head_length=0.3 * r,
+                    shaft_radius=0.06 * r,
+                    head_radius=0.2 * r,
+                    head_length=0.35 * r,
                 )
             else:
                 self._arrows.points = arrows
                 self._arrows.colors = np.tile(np.array(HEADING, np.uint8), (len(arrows), 1))
                 self._arrows.visible = True
-        wp_colours = np.tile(np.array((250, 250, 250), np.uint8), (max(len(pts), 1), 1))
+        wp_colours = np.tile(np.array((70, 70, 80), np.uint8), (max(len(pts), 1), 1))
         if len(pts):
             wp_colours[0] = (40, 200, 40)
             wp_colours[-1] = (200, 40, 200)
