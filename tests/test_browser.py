@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import shutil
 import socket
 import time
@@ -85,13 +86,12 @@ def wait(cond, timeout: float = 60.0, step: float = 0.02) -> None:
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     if CHROMIUM is None:
-        pytest.skip("Debian chromium is not installed")
+        if os.environ.get("CI"):  # CI installs chromium: the browser tests must run there, not skip
+            pytest.fail("Debian chromium is not installed (apt-get install chromium)")
+        pytest.skip("Debian chromium is not installed (apt-get install chromium)")
     from mocpp_app.app.server import Workbench
-    from mocpp_app.planners import load_planners
     from mocpp_app.settings import ModelSettings
 
-    if not {"nsga2", "circling"} <= set(load_planners()):
-        pytest.skip("nsga2 and circling planners are needed")
     wb = Workbench(
         "sphere",
         host="127.0.0.1",
