@@ -100,17 +100,28 @@ def spatial_chunks(centroids: np.ndarray, size: float) -> tuple[np.ndarray, np.n
 class RasterEngine:
     name = "raster"
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, chunk_size: float | None = None) -> None:
+    def __init__(
+        self,
+        vertices: np.ndarray,
+        faces: np.ndarray,
+        chunk_size: float | None = None,
+        max_edge: float = 2.5,
+    ) -> None:
+        from mocpp_app.geometry.distance import bisect_to_size
+
         self.ctx = create_context()
         self.n_faces = len(faces)
-        tri = np.asarray(vertices, dtype=np.float64)[faces]
-        centroids = tri.mean(axis=1)
+        # Long slivers are drawn as pieces of at most `max_edge`: chunks stay compact (culling works)
+        # and huge triangles reaching far outside the frustum are not left to the clipper's precision.
+        pieces, parent = bisect_to_size(np.asarray(vertices, dtype=np.float64)[faces], max_edge)
         # 2.5 m chunks (a quarter of the default far plane): a view draws only those near its frustum.
         size = chunk_size or max(2.5, float(np.ptp(vertices, axis=0).max()) / 64.0)
-        self.order, starts = spatial_chunks(centroids, size)
-        ends = np.r_[starts[1:], len(faces)]
+        order, starts = spatial_chunks(pieces.mean(axis=1), size)
+        self.face_of_piece = parent[order]  # drawing order -> original triangle ID
+        self.n_pieces = len(pieces)
+        ends = np.r_[starts[1:], len(pieces)]
         self.chunk_start, self.chunk_count = starts, ends - starts
-        sorted_tri = tri[self.order]
+        sorted_tri = pieces[order]
         chunk_of = np.repeat(np.arange(len(starts)), self.chunk_count)
         lo = np.full((len(starts), 3), np.inf)
         hi = np.full((len(starts), 3), -np.inf)
@@ -123,7 +134,7 @@ class RasterEngine:
         self._prog = self.ctx.program(vertex_shader=VERTEX_SHADER, fragment_shader=FRAGMENT_SHADER)
         self._vao = self.ctx.vertex_array(self._prog, [(self._vbo, "3f", "in_position")])
         self._mark = self.ctx.compute_shader(MARK_SHADER)
-        self._bits = self.ctx.buffer(reserve=4 * ((self.n_faces + 31) // 32 + 1))
+        self._bits = self.ctx.buffer(reserve=4 * ((self.n_pieces + 31) // 32 + 1))
         self._targets: dict[int, tuple] = {}  # resolution -> (ID texture, framebuffer)
         self.frames_rendered = 0
 
@@ -185,8 +196,8 @@ class RasterEngine:
                 self._mark.run(groups_x, groups_y, 1)
         ctx.memory_barrier()
         bits = np.frombuffer(self._bits.read(), dtype="<u4")
-        seen_sorted = np.unpackbits(bits.view(np.uint8), bitorder="little")[: self.n_faces].astype(bool)
-        return np.sort(self.order[seen_sorted]).astype(np.uint32)
+        seen = np.unpackbits(bits.view(np.uint8), bitorder="little")[: self.n_pieces].astype(bool)
+        return np.unique(self.face_of_piece[seen]).astype(np.uint32)
 
     def _runs(self, chunks: np.ndarray):
         """Merge adjacent chunks into contiguous draw ranges (start face, face count)."""

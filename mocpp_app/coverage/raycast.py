@@ -11,7 +11,8 @@ class RayScene:
     """Embree BVH over the mesh; `run` releases the GIL, so threads can share one scene."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
-        self._scene = rtcore_scene.EmbreeScene()
+        # Robust (watertight) traversal: rays must not slip through the edges shared by two triangles.
+        self._scene = rtcore_scene.EmbreeScene(robust=True)
         TriangleMesh(self._scene, np.ascontiguousarray(vertices, dtype=np.float32), faces.astype(np.int32))
 
     def first_hit(self, origins: np.ndarray, directions: np.ndarray, near: float, far: float) -> np.ndarray:

@@ -14,16 +14,19 @@ from scipy.spatial import cKDTree
 from mocpp_app.geometry.structure import Structure
 
 
-def bisect_to_size(tri: np.ndarray, max_edge: float, max_rounds: int = 64) -> np.ndarray:
+def bisect_to_size(tri: np.ndarray, max_edge: float, max_rounds: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """Split triangles (T, 3, 3) at the midpoint of their longest edge until no edge exceeds
-    `max_edge`. Unlike 1-to-4 subdivision, a long sliver becomes ~length/max_edge pieces, not its square."""
-    done = []
+    `max_edge`; returns the pieces and the index of the triangle each piece came from.
+    Unlike 1-to-4 subdivision, a long sliver becomes ~length/max_edge pieces, not its square."""
+    parent = np.arange(len(tri))
+    done, done_parent = [], []
     for _ in range(max_rounds):
         edges = np.roll(tri, -1, axis=1) - tri  # edge k runs from vertex k to vertex k+1
         lengths = np.linalg.norm(edges, axis=2)
         long = lengths.max(axis=1) > max_edge
         done.append(tri[~long])
-        tri = tri[long]
+        done_parent.append(parent[~long])
+        tri, parent = tri[long], parent[long]
         if len(tri) == 0:
             break
         k = lengths[long].argmax(axis=1)
@@ -31,8 +34,10 @@ def bisect_to_size(tri: np.ndarray, max_edge: float, max_rounds: int = 64) -> np
         vi, vj, vo = tri[rows, k], tri[rows, (k + 1) % 3], tri[rows, (k + 2) % 3]
         mid = 0.5 * (vi + vj)
         tri = np.concatenate([np.stack([vi, mid, vo], axis=1), np.stack([mid, vj, vo], axis=1)])
+        parent = np.concatenate([parent, parent])
     done.append(tri)
-    return np.concatenate(done)
+    done_parent.append(parent)
+    return np.concatenate(done), np.concatenate(done_parent)
 
 
 class MeshDistance:
@@ -42,7 +47,7 @@ class MeshDistance:
         self.structure = structure
         # Coarser pieces mean a wider ambiguous band (more exact queries) but a smaller tree.
         self.max_edge = max_edge or float(min(1.0, structure.longest_side / 8.0))
-        tri = bisect_to_size(structure.vertices[structure.faces], self.max_edge)
+        tri, _ = bisect_to_size(structure.vertices[structure.faces], self.max_edge)
         centroids = tri.mean(axis=1)
         # Every point of a sub-triangle lies within `radius` of its centroid.
         self.radius = float(np.linalg.norm(tri - centroids[:, None, :], axis=2).max())

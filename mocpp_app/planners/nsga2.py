@@ -87,9 +87,6 @@ class Nsga2Planner(Planner):
         callback: ProgressCallback | None = None,
     ) -> PlannerResult:
         """Evolve until the generations param or `termination` stops it; partial result on cancel."""
-        from mocpp_app.analysis.hypervolume import reference_point
-        from mocpp_app.planners.circling import circling_plans, plan_energies
-
         params = self.resolve_params(params)
         n = int(params["pop_size"])
         if n % 4:
@@ -97,12 +94,14 @@ class Nsga2Planner(Planner):
         stop = ops.limited(termination, generations=int(params["generations"]))
         rng = random.Random(seed)
         started = time.monotonic()
-        n_ids = problem.grid.count
-        pool = circling_plans(problem)
-        ref = reference_point(problem)
-        cap = float(plan_energies(problem, pool[:1])[0]) if params["energy_cap"] and pool else None
-        p_seed = float(params["p_seeded"]) if params["seeded"] else 0.0
-        genomes, n_seeded = ops.initial_genomes(rng, n, n_ids, pool, p_seed)
+        start = ops.evolution_start(problem, params, rng, n)
+        n_ids, ref, cap, genomes, n_seeded = (
+            start.n_ids,
+            start.reference_point,
+            start.energy_cap,
+            start.genomes,
+            start.n_seeded,
+        )
 
         archive = ops.FrontArchive()
         history = []

@@ -95,6 +95,30 @@ def initial_genomes(
     return out, seeded
 
 
+@dataclass(frozen=True)
+class EvolutionStart:
+    """What both evolutionary planners begin from (computed once per run)."""
+
+    n_ids: int  # candidate waypoints: genome IDs are 0..n_ids-1
+    reference_point: tuple[float, float]  # hypervolume reference of the structure
+    energy_cap: float | None  # energy of the densest circling plan, when capping is on
+    genomes: list[list[int]]  # the initial population
+    n_seeded: int  # how many of them are circling plans
+
+
+def evolution_start(problem, params: dict, rng: random.Random, n: int) -> EvolutionStart:
+    """The initial genomes (seeded from the circling sweeps with p_seeded when `seeded`), the energy
+    cap and the reference point, from the parameters both planners declare."""
+    from mocpp_app.analysis.hypervolume import reference_point
+    from mocpp_app.planners.circling import circling_plans, plan_energies
+
+    pool = circling_plans(problem)
+    cap = float(plan_energies(problem, pool[:1])[0]) if params["energy_cap"] and pool else None
+    p_seed = float(params["p_seeded"]) if params["seeded"] else 0.0
+    genomes, n_seeded = initial_genomes(rng, n, problem.grid.count, pool, p_seed)
+    return EvolutionStart(problem.grid.count, reference_point(problem), cap, genomes, n_seeded)
+
+
 @dataclass
 class FrontArchive:
     """Non-dominated plans found so far (by true objectives), each genome kept once."""
