@@ -30,6 +30,8 @@ class PlanProgressBar:
                 file=sys.stderr,
                 unit="",
                 dynamic_ncols=True,
+                # Redirected to a file or a CI log: a line every 10 s, not ten a second.
+                mininterval=0.1 if sys.stderr.isatty() else 10.0,
                 bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]{postfix}",
                 **tqdm_kwargs,
             )
