@@ -134,6 +134,27 @@ def open_page(pg, bench) -> None:
     time.sleep(1.0)  # let the software renderer draw the mesh
 
 
+CHART_STATE = """() => {
+  const el = document.querySelector('.js-plotly-plot');
+  if (!el || !el.data || !el._fullLayout || !el._fullLayout.xaxis) return null;
+  const fl = el._fullLayout;
+  return JSON.stringify([el.data.map(t => [t.x, t.y]), fl.xaxis.range, fl.yaxis.range]);
+}"""
+
+
+def settled_chart(pg, timeout: float = 20.0) -> None:
+    """Wait until the chart stops changing (a selection re-sends it), so point positions are current."""
+    end = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < end:
+        now = pg.evaluate(CHART_STATE)
+        if now is not None and now == last:
+            return
+        last = now
+        time.sleep(0.6)
+    raise AssertionError("the chart kept changing")
+
+
 def click_point(pg, x: float, y: float) -> float:
     """Hover first (plotly's click uses the hover data), then click where the point is drawn."""
     pg.mouse.move(x - 3, y - 3)
@@ -213,6 +234,7 @@ def test_click_front_point_renders_plan(page, bench):
     before = canvas_pixels(page)
     latencies = []
     for p in dict.fromkeys([0, n - 1, n // 2]):  # the middle plan last: it is the screenshot
+        settled_chart(page)
         x, y, _, custom = page.evaluate(POINT_XY, [0, p])
         seq = bench.state.selection.seq if bench.state.selection else 0
         t0 = click_point(page, x, y)
@@ -281,6 +303,7 @@ def test_compare_two_runs_and_inspect_the_second(page, bench):
     page.wait_for_function(
         "document.querySelector('.js-plotly-plot').data.filter(t => t.mode === 'lines+markers').length >= 2"
     )
+    settled_chart(page)
     x, y, _, custom = page.evaluate(POINT_XY, [1, 0])
     click_point(page, x, y)
     wait(lambda: bench.state.selection.run_key == second.key, timeout=30)
