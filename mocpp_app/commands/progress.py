@@ -37,6 +37,7 @@ class PlanProgressBar:
             )
         )
         self.last: Progress | None = None
+        self._tty = sys.stderr.isatty()
 
     def update(self, progress: Progress) -> None:
         """Show one Progress: move the bar to its fraction, print gen/evals/HV as the postfix."""
@@ -49,7 +50,7 @@ class PlanProgressBar:
                 self._bar.update(target - self._bar.n)
         self._bar.set_postfix_str(
             f"gen {progress.generation} evals {progress.evaluations} hv {progress.hypervolume:.3f}",
-            refresh=True,
+            refresh=self._tty,  # in a log, the bar's own mininterval decides when a line is written
         )
 
     __call__ = update
