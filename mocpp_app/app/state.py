@@ -458,16 +458,22 @@ class WorkbenchState:
             self.version += 1
             return self.selection
 
-    def step(self, delta: int) -> Selection | None:
-        """Move the selection along its run's front (by energy); start at the latest run's front."""
+    def _stepping_context(self) -> tuple:
+        """The selection, the run to step along (the selected one, else the latest) and, while that
+        run is active, its live plans with their order by energy."""
         with self.lock:
             sel = self.selection
             entry = self.runs.get(sel.run_key) if sel else self.latest_run()
+        live = entry.live if entry is not None and entry.active else ()
+        order = sorted(range(len(live)), key=lambda i: live[i].objectives[::-1])
+        return sel, entry, live, order
+
+    def step(self, delta: int) -> Selection | None:
+        """Move the selection along its run's front (by energy); start at the latest run's front."""
+        sel, entry, live, order = self._stepping_context()
         if entry is None:
             return None
-        live = entry.live if entry.active else ()
         if live:
-            order = sorted(range(len(live)), key=lambda i: live[i].objectives[::-1])
             at = (
                 order.index(sel.plan_id)
                 if sel and sel.live and sel.run_key == entry.key and sel.plan_id in order
@@ -494,14 +500,10 @@ class WorkbenchState:
 
     def select_index(self, index: int) -> Selection | None:
         """Select the index-th plan (by energy) of the selected or latest run's front (the slider)."""
-        with self.lock:
-            sel = self.selection
-            entry = self.runs.get(sel.run_key) if sel else self.latest_run()
+        sel, entry, live, order = self._stepping_context()
         if entry is None:
             return None
-        live = entry.live if entry.active else ()
         if live:
-            order = sorted(range(len(live)), key=lambda i: live[i].objectives[::-1])
             k = order[max(0, min(len(order) - 1, int(index)))]
             return self._select_live(entry, live, live[k].objectives)
         front = entry.front_plans()
