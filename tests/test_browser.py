@@ -13,6 +13,7 @@ import json
 import os
 import shutil
 import socket
+import tempfile
 import time
 from pathlib import Path
 
@@ -22,7 +23,8 @@ import pytest
 pytestmark = pytest.mark.browser
 
 CHROMIUM = shutil.which("chromium")
-SHOTS = Path(__file__).resolve().parents[1] / "docs" / "screenshots"
+# Screenshots go to a temporary folder; MOCPP_SCREENSHOTS=docs/screenshots refreshes the README's.
+SHOTS = Path(os.environ.get("MOCPP_SCREENSHOTS") or tempfile.mkdtemp(prefix="mocpp-shots-"))
 FLAGS = [
     "--headless",
     "--no-sandbox",
