@@ -80,3 +80,27 @@ def test_ring_plan_scores(sphere, sphere_problem):
     assert 0.3 < ev.coverage_score < 0.8  # a ring at the equator sees a band, not everything
     ids = [0, 1, 1, 2]
     assert sphere_problem.positions(ids)[0].shape == (3, 3)  # consecutive duplicate dropped
+
+
+def test_default_workers_one_for_raster_cores_for_embree():
+    import os
+
+    from mocpp_app.coverage.service import default_workers
+
+    assert default_workers("raster") == 1  # the GL driver already uses every core
+    assert default_workers("auto") == 1  # GL exists here (CI checks it)
+    assert default_workers("embree") == max(1, min(os.cpu_count() or 1, 8))
+
+
+def test_worker_processes_give_the_same_sets_as_in_process(sphere):
+    from mocpp_app.problem import InspectionProblem
+    from mocpp_app.settings import ModelSettings
+
+    a = np.array([[14.0, 1.0, 9.0], [13.0, -6.0, 14.0], [-14.0, 2.0, 5.0], [3.0, 14.0, 16.0]])
+    b = np.array([[13.0, 7.0, 12.0], [9.0, -12.0, 17.0], [-12.0, -6.0, 8.0], [-5.0, 13.0, 15.0]])
+    sets = {}
+    for workers in (1, 2):
+        with InspectionProblem(sphere, ModelSettings(resolution=64), engine="raster", workers=workers) as p:
+            sets[workers] = p.visibility.compute(list(zip(a, b)))
+    assert all(np.array_equal(x, y) for x, y in zip(sets[1], sets[2]))
+    assert all(len(x) > 0 for x in sets[1])

@@ -40,7 +40,12 @@ def add_settings_options(parser: argparse.ArgumentParser) -> None:
         choices=("auto", "raster", "embree"),
         help="coverage engine: raster (OpenGL ID buffers) or embree (ray casting)",
     )
-    group.add_argument("--workers", type=int, default=None, help="coverage worker processes (default: cores)")
+    group.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="coverage worker processes (default: 1 for raster, its driver uses all cores; cores for embree)",
+    )
 
 
 def settings_from_args(args: argparse.Namespace) -> ModelSettings:
@@ -61,7 +66,7 @@ def problem_from_args(args: argparse.Namespace, workers: int | None = None):
     structure = load_structure(args.structure)
     if structure.dropped_degenerate:
         note(args, f"dropped {structure.dropped_degenerate} zero-area triangles from {args.structure}")
-    n = workers if workers is not None else (args.workers or default_workers())
+    n = workers if workers is not None else (args.workers or default_workers(args.engine))
     if n < 1:
         raise MocppError(f"--workers must be at least 1, got {n}")
     return InspectionProblem(structure, settings_from_args(args), engine=args.engine, workers=n)

@@ -30,7 +30,7 @@ def run(args) -> int:
     from mocpp_app.coverage.service import default_workers
 
     settings = settings_from_args(args)
-    workers = args.workers or default_workers()
+    workers = args.workers or default_workers(args.engine)
     note(args, f"mocpp workbench on http://{args.host}:{args.port} (sessions in {args.sessions})")
     serve(args.structure, args.host, args.port, args.sessions, settings, args.engine, workers)
     return 0

@@ -39,7 +39,17 @@ def _work(groups: list[ViewGroup]) -> tuple[list[np.ndarray], int]:
     return _render(_worker["engine"], groups)
 
 
-def default_workers() -> int:
+def default_workers(engine: str = "auto") -> int:
+    """Worker processes that pay off: one for the raster engine, whose GL driver (Mesa's llvmpipe, or a
+    GPU) already spreads one context over every core (measured: 2 processes ran 5-15% slower than one),
+    and one per core for embree ray casting."""
+    if engine == "raster":
+        return 1
+    if engine == "auto":
+        from mocpp_app.coverage.raster import gl_available
+
+        if gl_available():
+            return 1
     return max(1, min(os.cpu_count() or 1, 8))
 
 
