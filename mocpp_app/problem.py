@@ -17,7 +17,7 @@ import numpy as np
 
 from mocpp_app.coverage.cache import EdgeCache, EdgeRecord, edge_key
 from mocpp_app.coverage.service import VisibilityService
-from mocpp_app.energy import edge_lengths, path_energy
+from mocpp_app.energy import path_energy
 from mocpp_app.errors import MocppError
 from mocpp_app.geometry.distance import MeshDistance
 from mocpp_app.geometry.grid import CandidateGrid, build_grid
@@ -192,9 +192,6 @@ class InspectionProblem:
             total_area=total,
             edge_collides=collides,
         )
-
-    def edge_lengths(self, points: np.ndarray) -> np.ndarray:
-        return edge_lengths(points)
 
     def close(self) -> None:
         self.visibility.close()

@@ -93,7 +93,3 @@ class ModelSettings:
 
     def replace(self, **changes: Any) -> ModelSettings:
         return dataclasses.replace(self, **changes)
-
-    def coverage_key(self) -> tuple:
-        """What an edge's visible set depends on (used to key caches)."""
-        return (self.snapshot_spacing, self.resolution, self.fov_deg, self.near, self.far)

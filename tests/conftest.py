@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import trimesh
@@ -38,3 +40,13 @@ def plane_mesh(x: float, size: float, cells: int, centre=(0.0, 0.0)) -> trimesh.
     a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
     faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
     return trimesh.Trimesh(verts, faces, process=False)
+
+
+def wait(cond, timeout: float = 60.0, step: float = 0.02) -> None:
+    """Poll `cond` until it holds; fail the test after `timeout` seconds."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(step)
+    raise AssertionError("timed out")

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 import socket
-import time
 
 import numpy as np
 import pytest
+from conftest import wait
 
 from mocpp_app.app.charts import front_figure
 from mocpp_app.app.state import WorkbenchState
@@ -20,15 +20,6 @@ from mocpp_app.settings import ModelSettings
 
 SMALL = ModelSettings(resolution=64)
 NSGA = {"generations": 6, "pop_size": 12}
-
-
-def wait(cond, timeout: float = 60.0, step: float = 0.05) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(step)
-    raise AssertionError("timed out")
 
 
 @pytest.fixture()
