@@ -1,8 +1,18 @@
-"""Main coverage engine: offscreen OpenGL renders triangle IDs (gl_PrimitiveID) into an R32UI buffer.
+"""Main coverage engine: offscreen OpenGL renders of triangle IDs mark a per-triangle bitset on the GPU.
 
-A compute shader then sets one bit per visible triangle in a bitset that stays on the GPU across all
-views of an edge, so only n_faces/8 bytes are read back per edge. Faces are sorted into spatial
-chunks; a view draws only the chunks that can intersect its frustum (depth <= far).
+The bitset stays on the GPU across all views of an edge, so only n_faces/8 bytes are read back per
+edge. Faces are sorted into spatial chunks; a view draws only the chunks that can intersect its
+frustum (depth <= far). Two ways to mark a frame, chosen per mesh (both exact up to depth ties):
+
+- ``single`` (geometry-heavy meshes): one pass without culling writes gl_PrimitiveID into an R32UI
+  buffer (back faces pushed a hair behind, so a front face wins a silhouette tie as in ray casting),
+  then a compute shader scans the buffer and sets the bits.
+- ``prepass`` (light meshes, where the frame is pixel-bound): a depth-only pass, then the same
+  geometry again with depth test EQUAL and early fragment tests, where each visible fragment sets its
+  triangle's bit directly; no ID buffer and no scan (1.6x faster per frame on the sphere), but it
+  draws the geometry four times (front and back faces culled separately, so polygon offset breaks
+  ties), which costs more than the scan once a frame draws thousands of triangles.
+
 moderngl holds the GIL: use one engine per process to use several cores.
 """
 
@@ -13,18 +23,44 @@ import numpy as np
 from mocpp_app.coverage.views import CameraViews
 from mocpp_app.errors import MocppError
 
+# `invariant`: the depth pre-pass and the marking pass must compute bit-identical depths.
 VERTEX_SHADER = """
 #version 430
 in vec3 in_position;
 uniform mat4 mvp;
+invariant gl_Position;
 void main() { gl_Position = mvp * vec4(in_position, 1.0); }
 """
 
-FRAGMENT_SHADER = """
+# Single pass, no culling: back faces lose depth ties against front faces (like polygon offset 1, 4
+# of a 24-bit depth buffer), so where a front and a back face meet at a silhouette the front one wins.
+ID_FRAGMENT_SHADER = """
 #version 430
 uniform uint id_offset;
 out uint face_id;
-void main() { face_id = uint(gl_PrimitiveID) + id_offset + 1u; }
+void main() {
+    float z = gl_FragCoord.z;
+    gl_FragDepth = gl_FrontFacing ? z : z + max(abs(dFdx(z)), abs(dFdy(z))) + 4.0 / 16777216.0;
+    face_id = uint(gl_PrimitiveID) + id_offset + 1u;
+}
+"""
+
+DEPTH_FRAGMENT_SHADER = """
+#version 430
+void main() { }
+"""
+
+# Runs only for fragments that pass the EQUAL depth test; reading the word first keeps atomics rare.
+MARK_FRAGMENT_SHADER = """
+#version 430
+layout(early_fragment_tests) in;
+uniform uint id_offset;
+layout(std430, binding = 1) buffer Seen { uint bits[]; };
+void main() {
+    uint j = uint(gl_PrimitiveID) + id_offset;
+    uint m = 1u << (j & 31u);
+    if ((bits[j >> 5] & m) == 0u) atomicOr(bits[j >> 5], m);
+}
 """
 
 # One invocation scans a 16-pixel row strip and sets a bit only where the ID changes: atomics on the
@@ -47,6 +83,12 @@ void main() {
     }
 }
 """
+# Meshes with at most this many drawn pieces use the depth pre-pass (measured: sphere, 1344 pieces,
+# 7.0 -> 4.4 ms per frame; ssiv, 25884 pieces, 8.6 -> 10.2 ms with it, so it keeps the single pass).
+PREPASS_MAX_PIECES = 8192
+MODES = ("auto", "single", "prepass")
+# Front faces first, then back faces pushed a hair behind (the pre-pass culls each side in turn).
+SIDES = (("back", (0.0, 0.0)), ("front", (1.0, 4.0)))
 _gl_ok: bool | None = None
 
 
@@ -106,9 +148,12 @@ class RasterEngine:
         faces: np.ndarray,
         chunk_size: float | None = None,
         max_edge: float = 2.5,
+        mode: str = "auto",
     ) -> None:
         from mocpp_app.geometry.distance import bisect_to_size
 
+        if mode not in MODES:
+            raise MocppError(f"unknown raster mode {mode!r}; use one of {', '.join(MODES)}")
         self.ctx = create_context()
         self.n_faces = len(faces)
         # Long slivers are drawn as pieces of at most `max_edge`: chunks stay compact (culling works)
@@ -119,6 +164,9 @@ class RasterEngine:
         order, starts = spatial_chunks(pieces.mean(axis=1), size)
         self.face_of_piece = parent[order]  # drawing order -> original triangle ID
         self.n_pieces = len(pieces)
+        if mode == "auto":
+            mode = "prepass" if self.n_pieces <= PREPASS_MAX_PIECES else "single"
+        self.mode = mode
         ends = np.r_[starts[1:], len(pieces)]
         self.chunk_start, self.chunk_count = starts, ends - starts
         sorted_tri = pieces[order]
@@ -131,18 +179,29 @@ class RasterEngine:
         self.chunk_radius = 0.5 * np.linalg.norm(hi - lo, axis=1)
 
         self._vbo = self.ctx.buffer(sorted_tri.astype("f4").tobytes())
-        self._prog = self.ctx.program(vertex_shader=VERTEX_SHADER, fragment_shader=FRAGMENT_SHADER)
-        self._vao = self.ctx.vertex_array(self._prog, [(self._vbo, "3f", "in_position")])
-        self._mark = self.ctx.compute_shader(MARK_SHADER)
+        if self.mode == "single":
+            self._id = self._program(ID_FRAGMENT_SHADER)
+            self._mark = self.ctx.compute_shader(MARK_SHADER)
+        else:
+            self._depth = self._program(DEPTH_FRAGMENT_SHADER)
+            self._marking = self._program(MARK_FRAGMENT_SHADER)
         self._bits = self.ctx.buffer(reserve=4 * ((self.n_pieces + 31) // 32 + 1))
-        self._targets: dict[int, tuple] = {}  # resolution -> (ID texture, framebuffer)
+        self._targets: dict[int, tuple] = {}  # resolution -> (ID texture or None, framebuffer)
         self.frames_rendered = 0
+
+    def _program(self, fragment_shader: str):
+        prog = self.ctx.program(vertex_shader=VERTEX_SHADER, fragment_shader=fragment_shader)
+        return prog, self.ctx.vertex_array(prog, [(self._vbo, "3f", "in_position")])
 
     def _target(self, n: int):
         if n not in self._targets:
-            ids = self.ctx.texture((n, n), 1, dtype="u4")
             depth = self.ctx.depth_texture((n, n))
-            self._targets[n] = (ids, self.ctx.framebuffer(color_attachments=[ids], depth_attachment=depth))
+            if self.mode == "single":
+                ids = self.ctx.texture((n, n), 1, dtype="u4")
+                fbo = self.ctx.framebuffer(color_attachments=[ids], depth_attachment=depth)
+                self._targets[n] = (ids, fbo)
+            else:
+                self._targets[n] = (None, self.ctx.framebuffer(depth_attachment=depth))
         return self._targets[n]
 
     def _chunks_in_view(self, views: CameraViews, k: int) -> np.ndarray:
@@ -166,38 +225,54 @@ class RasterEngine:
 
         ctx = self.ctx
         self._bits.clear()
-        ctx.enable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+        ctx.enable(moderngl.DEPTH_TEST)
         for group in views:
             cam = group.camera
             ids, fbo = self._target(cam.resolution)
             proj = perspective(cam.tan_half_fov, cam.near, cam.far)
-            groups_x, groups_y = (cam.resolution + 127) // 128, (cam.resolution + 31) // 32
             for k in range(len(group)):
                 chunks = self._chunks_in_view(group, k)
                 self.frames_rendered += 1
                 if len(chunks) == 0:
                     continue
-                fbo.use()
-                fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
-                mvp = proj @ look_at(group.eyes[k], group.forward[k], group.up[k])
-                self._prog["mvp"].write(mvp.T.astype("f4").tobytes())
+                mvp = (proj @ look_at(group.eyes[k], group.forward[k], group.up[k])).T.astype("f4").tobytes()
                 runs = self._runs(chunks)
-                # Front faces first, then back faces pushed a hair behind: where a front and a back
-                # face meet at the same depth (a silhouette edge) the front face wins, as in ray casting.
-                for side, offset in (("back", (0.0, 0.0)), ("front", (1.0, 4.0))):
-                    ctx.cull_face = side
-                    ctx.polygon_offset = offset
-                    for start, count in runs:
-                        self._prog["id_offset"].value = int(start)
-                        self._vao.render(moderngl.TRIANGLES, vertices=3 * int(count), first=3 * int(start))
-                ctx.polygon_offset = (0.0, 0.0)
-                ids.bind_to_image(0, read=True, write=False)
+                fbo.use()
                 self._bits.bind_to_storage_buffer(1)
-                self._mark.run(groups_x, groups_y, 1)
+                if self.mode == "single":
+                    fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
+                    ctx.disable(moderngl.CULL_FACE)
+                    self._draw(self._id, mvp, runs, ((None, (0.0, 0.0)),))
+                    ids.bind_to_image(0, read=True, write=False)
+                    self._mark.run((cam.resolution + 127) // 128, (cam.resolution + 31) // 32, 1)
+                else:
+                    fbo.clear(depth=1.0)
+                    ctx.enable(moderngl.CULL_FACE)
+                    self._draw(self._depth, mvp, runs, SIDES)
+                    ctx.depth_func = "=="
+                    self._draw(self._marking, mvp, runs, SIDES)
+                    ctx.depth_func = "<"
         ctx.memory_barrier()
         bits = np.frombuffer(self._bits.read(), dtype="<u4")
         seen = np.unpackbits(bits.view(np.uint8), bitorder="little")[: self.n_pieces].astype(bool)
         return np.unique(self.face_of_piece[seen]).astype(np.uint32)
+
+    def _draw(self, program, mvp: bytes, runs, sides) -> None:
+        """Draw the chunk runs once per (culled side, polygon offset); side None draws both."""
+        import moderngl
+
+        prog, vao = program
+        prog["mvp"].write(mvp)
+        has_offset = "id_offset" in prog
+        for side, offset in sides:
+            if side is not None:
+                self.ctx.cull_face = side
+            self.ctx.polygon_offset = offset
+            for start, count in runs:
+                if has_offset:
+                    prog["id_offset"].value = int(start)
+                vao.render(moderngl.TRIANGLES, vertices=3 * int(count), first=3 * int(start))
+        self.ctx.polygon_offset = (0.0, 0.0)
 
     def _runs(self, chunks: np.ndarray):
         """Merge adjacent chunks into contiguous draw ranges (start face, face count)."""
