@@ -53,6 +53,7 @@ def run(args) -> int:
         edges = problem.visibility.edges_computed
         hits, misses = problem.cache.hits, problem.cache.misses
         vis_s = problem.visibility.seconds
+        frames = problem.visibility.frames_rendered
         # The circling front at the same reference point (its edges are cached by the seeding).
         _, circ_doc = execute(problem, "circling", {}, 0, Termination())
         circ = np.array([[p["coverage_score"], p["energy"]] for p in circ_doc["plans"]]).reshape(-1, 2)
@@ -77,6 +78,8 @@ def run(args) -> int:
         f"cache_hit_rate {hits / max(hits + misses, 1):.3f} (hits {hits}, misses {misses})",
         f"edges_per_s {edges / max(vis_s, 1e-9):.2f}"
         f" (coverage time {vis_s:.1f} s, {vis_s / max(wall, 1e-9):.0%} of wall)",
+        f"frames_rendered {frames} ({1000 * vis_s / max(frames, 1):.2f} ms/frame,"
+        f" {frames / max(edges, 1):.1f} frames/edge)",
         f"reference_point {ref[0]:.2f} {ref[1]:.3f}",
         f"hypervolume {doc['hypervolume']:.4f}",
         f"circling_hypervolume {hv_circ:.4f}",
