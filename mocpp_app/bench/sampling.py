@@ -10,6 +10,8 @@ from __future__ import annotations
 import sys
 import time
 
+import numpy as np
+
 from mocpp_app.commands.common import add_settings_options, add_structure_option, problem_from_args
 
 
@@ -86,6 +88,15 @@ def run(args) -> int:
             lines.append(
                 f"f=1.0 start {r['start']}: coverage {r['achieved_coverage']:.4f} energy {r['energy']:.2f}"
                 " (target coverage >= 0.995, energy <= 40; published 35.2-45.1 on the sphere)"
+            )
+        if len(full) > 1:
+            cov = np.array([r["achieved_coverage"] for r in full])
+            energy = np.array([r["energy"] for r in full])
+            ok_e = energy[cov >= 0.995]
+            lines.append(
+                f"f=1.0 over {len(full)} starts: energy min {energy.min():.2f} median {np.median(energy):.2f}"
+                f" max {energy.max():.2f}; coverage min {cov.min():.4f} median {np.median(cov):.4f};"
+                f" best with coverage >= 0.995: {ok_e.min() if len(ok_e) else float('nan'):.2f}"
             )
         lines += [
             f"plans {len(result.plans)} on_front {int(result.nondominated().sum())}",
