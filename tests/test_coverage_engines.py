@@ -9,21 +9,12 @@ import pytest
 import trimesh
 from conftest import mesh_structure, plane_mesh
 
-from mocpp_app.coverage.engine import make_engine
+from mocpp_app.coverage.engine import RASTER_MODES, make_engine
 from mocpp_app.coverage.views import CameraViews, edge_views, snapshot_positions
 from mocpp_app.errors import MocppError
 from mocpp_app.settings import CameraSpec, ModelSettings
 
-ENGINES = ("raster-single", "raster-prepass", "embree")
-
-
-def make(engine: str, vertices, faces):
-    """An engine by test name: the raster engine in each of its marking modes, or embree."""
-    if engine.startswith("raster-"):
-        from mocpp_app.coverage.raster import RasterEngine
-
-        return RasterEngine(vertices, faces, mode=engine.split("-", 1)[1])
-    return make_engine(engine, vertices, faces)
+ENGINES = (*(f"raster:{m}" for m in RASTER_MODES), "embree")  # the raster engine in each mode
 
 
 def look_along_x(camera: CameraSpec, eyes=((0.0, 0.0, 0.0),)) -> list[CameraViews]:
@@ -37,7 +28,7 @@ def test_plane_at_known_distance_shows_the_frustum_footprint(engine):
     d, cell = 5.0, 0.05
     mesh = plane_mesh(d, 10.0, 200)
     cam = CameraSpec("h", 0.0, fov_deg=46.0, resolution=256)
-    seen = make(engine, mesh.vertices, mesh.faces).visible(look_along_x(cam))
+    seen = make_engine(engine, mesh.vertices, mesh.faces).visible(look_along_x(cam))
     area = mesh.area_faces[seen].sum()
     side = 2 * d * math.tan(math.radians(23.0))
     # Whole triangles count: the seen area exceeds the footprint by at most one cell ring.
@@ -50,7 +41,7 @@ def test_far_plane_clips_by_depth(engine):
     far_tri = plane_mesh(10.05, 0.2, 1, centre=(0.5, 0.0))
     mesh = trimesh.util.concatenate([near_tri, far_tri])
     cam = CameraSpec("h", 0.0, resolution=128, near=0.1, far=10.0)
-    seen = set(make(engine, mesh.vertices, mesh.faces).visible(look_along_x(cam)).tolist())
+    seen = set(make_engine(engine, mesh.vertices, mesh.faces).visible(look_along_x(cam)).tolist())
     assert seen == {0, 1}  # the two triangles of the plane just inside; none of the one beyond
 
 
@@ -61,7 +52,7 @@ def test_depth_is_measured_along_the_view_axis_not_the_ray(engine):
     t = math.tan(math.radians(23.0)) * 9.9
     corner = plane_mesh(9.9, 0.3, 1, centre=(t - 0.1, t - 0.1))
     cam = CameraSpec("h", 0.0, resolution=128)
-    seen = make(engine, corner.vertices, corner.faces).visible(look_along_x(cam))
+    seen = make_engine(engine, corner.vertices, corner.faces).visible(look_along_x(cam))
     assert len(seen) > 0
 
 
@@ -71,7 +62,7 @@ def test_occluder_hides_what_is_behind_it(engine):
     occluder = plane_mesh(3.0, 1.0, 1)
     mesh = trimesh.util.concatenate([back, occluder])
     cam = CameraSpec("h", 0.0, resolution=256)
-    seen = make(engine, mesh.vertices, mesh.faces).visible(look_along_x(cam))
+    seen = make_engine(engine, mesh.vertices, mesh.faces).visible(look_along_x(cam))
     n_back = len(back.faces)
     assert {n_back, n_back + 1} <= set(seen.tolist())
     centres = back.triangles_center[seen[seen < n_back]]
@@ -80,13 +71,13 @@ def test_occluder_hides_what_is_behind_it(engine):
     assert not hidden.any()
 
 
-@pytest.mark.parametrize("mode", ("raster-single", "raster-prepass"))
+@pytest.mark.parametrize("mode", ENGINES[:-1])
 def test_engines_agree_on_the_sphere_and_the_valve(sphere, mode):
     from mocpp_app.geometry.structure import load_structure
 
     for structure in (sphere, load_structure("ssiv")):
         settings = ModelSettings(resolution=256)
-        raster = make(mode, structure.vertices, structure.faces)
+        raster = make_engine(mode, structure.vertices, structure.faces)
         embree = make_engine("embree", structure.vertices, structure.faces)
         areas = structure.face_areas
         lo, hi = structure.bounds
@@ -117,6 +108,8 @@ def test_raster_mode_follows_the_mesh_size(sphere):
     assert (light.mode, heavy.mode) == ("prepass", "single")
     with pytest.raises(MocppError, match="unknown raster mode"):
         RasterEngine(sphere.vertices, sphere.faces, mode="fast")
+    with pytest.raises(MocppError, match="unknown coverage engine"):
+        make_engine("raster:fast", sphere.vertices, sphere.faces)
 
 
 def test_snapshots_include_both_ends_and_respect_spacing():

@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from mocpp_app.commands.common import add_settings_options, add_structure_option, problem_from_args
-from mocpp_app.coverage.engine import make_engine
+from mocpp_app.coverage.engine import ENGINE_CHOICES, make_engine
 from mocpp_app.coverage.views import edge_views
 
 
@@ -21,7 +21,7 @@ def register(bsub) -> None:
     p = bsub.add_parser("coverage", help="coverage engine speed and agreement against naive embree")
     add_structure_option(p)
     p.add_argument("--edges", type=int, default=20, help="random collision-free grid edges (default 20)")
-    p.add_argument("--main", default="raster", choices=("raster", "embree"), help="engine to measure")
+    p.add_argument("--main", default="raster", choices=ENGINE_CHOICES[1:], help="engine to measure")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     add_settings_options(p)

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from mocpp_app.coverage.engine import ENGINE_CHOICES
 from mocpp_app.errors import MocppError
 from mocpp_app.settings import ModelSettings
 
@@ -37,8 +38,9 @@ def add_settings_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--engine",
         default="auto",
-        choices=("auto", "raster", "embree"),
-        help="coverage engine: raster (OpenGL ID buffers) or embree (ray casting)",
+        choices=ENGINE_CHOICES,
+        help="coverage engine: raster (OpenGL ID buffers; raster:MODE fixes how frames are marked) or"
+        " embree (ray casting)",
     )
     group.add_argument(
         "--workers",

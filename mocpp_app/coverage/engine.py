@@ -15,6 +15,9 @@ from mocpp_app.coverage.views import CameraViews
 from mocpp_app.errors import MocppError
 
 ENGINES = ("raster", "embree")
+# `raster` picks its frame-marking mode per mesh; `raster:MODE` fixes it (for benchmarks and tests).
+RASTER_MODES = ("single", "culled", "prepass")
+ENGINE_CHOICES = ("auto", "raster", *(f"raster:{m}" for m in RASTER_MODES), "embree")
 
 
 class CoverageEngine(Protocol):
@@ -28,13 +31,13 @@ class CoverageEngine(Protocol):
 
 def make_engine(name: str, vertices: np.ndarray, faces: np.ndarray) -> CoverageEngine:
     """`auto` picks raster when a GL context can be created, embree otherwise."""
-    if name not in (*ENGINES, "auto"):
-        raise MocppError(f"unknown coverage engine {name!r}; use one of auto, {', '.join(ENGINES)}")
-    if name in ("raster", "auto"):
+    if name not in ENGINE_CHOICES:
+        raise MocppError(f"unknown coverage engine {name!r}; use one of {', '.join(ENGINE_CHOICES)}")
+    if name.startswith("raster") or name == "auto":
         from mocpp_app.coverage.raster import RasterEngine, gl_available
 
-        if name == "raster" or gl_available():
-            return RasterEngine(vertices, faces)
+        if name != "auto" or gl_available():
+            return RasterEngine(vertices, faces, mode=name.partition(":")[2] or "auto")
     from mocpp_app.coverage.embree_engine import EmbreeEngine
 
     return EmbreeEngine(vertices, faces)

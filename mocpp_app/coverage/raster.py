@@ -7,6 +7,8 @@ frustum (depth <= far). Two ways to mark a frame, chosen per mesh (both exact up
 - ``single`` (geometry-heavy meshes): one pass without culling writes gl_PrimitiveID into an R32UI
   buffer (back faces pushed a hair behind, so a front face wins a silhouette tie as in ray casting),
   then a compute shader scans the buffer and sets the bits.
+- ``culled``: the same ID buffer drawn in two culled passes (front faces, then back faces with a
+  polygon offset): twice the geometry, but early depth tests (``single`` writes gl_FragDepth).
 - ``prepass`` (light meshes, where the frame is pixel-bound): a depth-only pass, then the same
   geometry again with depth test EQUAL and early fragment tests, where each visible fragment sets its
   triangle's bit directly; no ID buffer and no scan (1.6x faster per frame on the sphere), but it
@@ -43,6 +45,13 @@ void main() {
     gl_FragDepth = gl_FrontFacing ? z : z + max(abs(dFdx(z)), abs(dFdy(z))) + 4.0 / 16777216.0;
     face_id = uint(gl_PrimitiveID) + id_offset + 1u;
 }
+"""
+
+CULLED_ID_FRAGMENT_SHADER = """
+#version 430
+uniform uint id_offset;
+out uint face_id;
+void main() { face_id = uint(gl_PrimitiveID) + id_offset + 1u; }
 """
 
 DEPTH_FRAGMENT_SHADER = """
@@ -86,7 +95,7 @@ void main() {
 # Meshes with at most this many drawn pieces use the depth pre-pass (measured: sphere, 1344 pieces,
 # 7.0 -> 4.4 ms per frame; ssiv, 25884 pieces, 8.6 -> 10.2 ms with it, so it keeps the single pass).
 PREPASS_MAX_PIECES = 8192
-MODES = ("auto", "single", "prepass")
+MODES = ("auto", "single", "culled", "prepass")
 # Front faces first, then back faces pushed a hair behind (the pre-pass culls each side in turn).
 SIDES = (("back", (0.0, 0.0)), ("front", (1.0, 4.0)))
 _gl_ok: bool | None = None
@@ -179,8 +188,8 @@ class RasterEngine:
         self.chunk_radius = 0.5 * np.linalg.norm(hi - lo, axis=1)
 
         self._vbo = self.ctx.buffer(sorted_tri.astype("f4").tobytes())
-        if self.mode == "single":
-            self._id = self._program(ID_FRAGMENT_SHADER)
+        if self.mode != "prepass":
+            self._id = self._program(ID_FRAGMENT_SHADER if mode == "single" else CULLED_ID_FRAGMENT_SHADER)
             self._mark = self.ctx.compute_shader(MARK_SHADER)
         else:
             self._depth = self._program(DEPTH_FRAGMENT_SHADER)
@@ -196,7 +205,7 @@ class RasterEngine:
     def _target(self, n: int):
         if n not in self._targets:
             depth = self.ctx.depth_texture((n, n))
-            if self.mode == "single":
+            if self.mode != "prepass":
                 ids = self.ctx.texture((n, n), 1, dtype="u4")
                 fbo = self.ctx.framebuffer(color_attachments=[ids], depth_attachment=depth)
                 self._targets[n] = (ids, fbo)
@@ -239,19 +248,23 @@ class RasterEngine:
                 runs = self._runs(chunks)
                 fbo.use()
                 self._bits.bind_to_storage_buffer(1)
-                if self.mode == "single":
-                    fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
-                    ctx.disable(moderngl.CULL_FACE)
-                    self._draw(self._id, mvp, runs, ((None, (0.0, 0.0)),))
-                    ids.bind_to_image(0, read=True, write=False)
-                    self._mark.run((cam.resolution + 127) // 128, (cam.resolution + 31) // 32, 1)
-                else:
+                if self.mode == "prepass":
                     fbo.clear(depth=1.0)
                     ctx.enable(moderngl.CULL_FACE)
                     self._draw(self._depth, mvp, runs, SIDES)
                     ctx.depth_func = "=="
                     self._draw(self._marking, mvp, runs, SIDES)
                     ctx.depth_func = "<"
+                else:
+                    fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
+                    if self.mode == "single":
+                        ctx.disable(moderngl.CULL_FACE)
+                        self._draw(self._id, mvp, runs, ((None, (0.0, 0.0)),))
+                    else:
+                        ctx.enable(moderngl.CULL_FACE)
+                        self._draw(self._id, mvp, runs, SIDES)
+                    ids.bind_to_image(0, read=True, write=False)
+                    self._mark.run((cam.resolution + 127) // 128, (cam.resolution + 31) // 32, 1)
         ctx.memory_barrier()
         bits = np.frombuffer(self._bits.read(), dtype="<u4")
         seen = np.unpackbits(bits.view(np.uint8), bitorder="little")[: self.n_pieces].astype(bool)

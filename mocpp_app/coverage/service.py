@@ -43,7 +43,7 @@ def default_workers(engine: str = "auto") -> int:
     """Worker processes that pay off: one for the raster engine, whose GL driver (Mesa's llvmpipe, or a
     GPU) already spreads one context over every core (measured: 2 processes ran 5-15% slower than one),
     and one per core for embree ray casting."""
-    if engine == "raster":
+    if engine.startswith("raster"):
         return 1
     if engine == "auto":
         from mocpp_app.coverage.raster import gl_available
