@@ -93,11 +93,13 @@ void main() {
 }
 """
 # Meshes with at most this many drawn pieces use the depth pre-pass (measured: sphere, 1344 pieces,
-# 7.0 -> 4.4 ms per frame; ssiv, 25884 pieces, 8.6 -> 10.2 ms with it, so it keeps the single pass).
+# 7.0 -> 4.4 ms per frame, plan benchmark 99 -> 52 s; ssiv, 25884 pieces, 8.6 -> 10.2 ms with it).
 PREPASS_MAX_PIECES = 8192
 MODES = ("auto", "single", "culled", "prepass")
-# Front faces first, then back faces pushed a hair behind (the pre-pass culls each side in turn).
+# Draw passes as (face culled, polygon offset): front faces, then back faces pushed a hair behind so a
+# front face wins a silhouette tie (prepass, culled); or every face in one pass (single).
 SIDES = (("back", (0.0, 0.0)), ("front", (1.0, 4.0)))
+BOTH_SIDES = ((None, (0.0, 0.0)),)
 _gl_ok: bool | None = None
 
 
@@ -250,19 +252,13 @@ class RasterEngine:
                 self._bits.bind_to_storage_buffer(1)
                 if self.mode == "prepass":
                     fbo.clear(depth=1.0)
-                    ctx.enable(moderngl.CULL_FACE)
                     self._draw(self._depth, mvp, runs, SIDES)
                     ctx.depth_func = "=="
                     self._draw(self._marking, mvp, runs, SIDES)
                     ctx.depth_func = "<"
                 else:
                     fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
-                    if self.mode == "single":
-                        ctx.disable(moderngl.CULL_FACE)
-                        self._draw(self._id, mvp, runs, ((None, (0.0, 0.0)),))
-                    else:
-                        ctx.enable(moderngl.CULL_FACE)
-                        self._draw(self._id, mvp, runs, SIDES)
+                    self._draw(self._id, mvp, runs, BOTH_SIDES if self.mode == "single" else SIDES)
                     ids.bind_to_image(0, read=True, write=False)
                     self._mark.run((cam.resolution + 127) // 128, (cam.resolution + 31) // 32, 1)
         ctx.memory_barrier()
@@ -271,14 +267,17 @@ class RasterEngine:
         return np.unique(self.face_of_piece[seen]).astype(np.uint32)
 
     def _draw(self, program, mvp: bytes, runs, sides) -> None:
-        """Draw the chunk runs once per (culled side, polygon offset); side None draws both."""
+        """Draw the chunk runs once per (culled side, polygon offset); side None culls nothing."""
         import moderngl
 
         prog, vao = program
         prog["mvp"].write(mvp)
         has_offset = "id_offset" in prog
         for side, offset in sides:
-            if side is not None:
+            if side is None:
+                self.ctx.disable(moderngl.CULL_FACE)
+            else:
+                self.ctx.enable(moderngl.CULL_FACE)
                 self.ctx.cull_face = side
             self.ctx.polygon_offset = offset
             for start, count in runs:
