@@ -215,13 +215,6 @@ class MoeadPlanner(Planner):
         rng = random.Random(seed)
         started = time.monotonic()
         start = ops.evolution_start(problem, params, rng, n)
-        n_ids, ref, cap, genomes, n_seeded = (
-            start.n_ids,
-            start.reference_point,
-            start.energy_cap,
-            start.genomes,
-            start.n_seeded,
-        )
 
         archive = ops.FrontArchive()
         history = []
@@ -235,12 +228,12 @@ class MoeadPlanner(Planner):
                 raise
             records = [ops.plan_record(problem, g, ev) for g, ev in zip(batch, evs)]
             archive.add(batch, records)
-            return [(ops.objectives(ev, cap), r) for ev, r in zip(evs, records)]
+            return [(ops.objectives(ev, start.energy_cap), r) for ev, r in zip(evs, records)]
 
         pproblem = PlatypusProblem(1, 2)
-        pproblem.types[:] = [PlanType(rng, n_ids)]
+        pproblem.types[:] = [PlanType(rng, start.n_ids)]
         seeds = []
-        for g in genomes:
+        for g in start.genomes:
             s = Solution(pproblem)
             s.variables[:] = [g]
             seeds.append(s)
@@ -254,7 +247,9 @@ class MoeadPlanner(Planner):
             delta=float(params["delta"]),
             eta=1,
             generator=InjectedPopulation(list(reversed(seeds))),
-            variator=PlanVariator(rng, n_ids, float(params["p_crossover"]), float(params["p_mutation"])),
+            variator=PlanVariator(
+                rng, start.n_ids, float(params["p_crossover"]), float(params["p_mutation"])
+            ),
         )
 
         def finish(generation: int, cancelled: bool) -> PlannerResult:
@@ -262,8 +257,8 @@ class MoeadPlanner(Planner):
             plans = ops.merge_plans([(g, r) for g, r in pop if r is not None], archive)
             extra = {
                 "generations": generation,
-                "seeded_initial": n_seeded,
-                "energy_cap": cap,
+                "seeded_initial": start.n_seeded,
+                "energy_cap": start.energy_cap,
                 "population": len(pop),
                 "matings": algo.matings,
                 "self_matings": algo.self_matings,
@@ -290,7 +285,7 @@ class MoeadPlanner(Planner):
                 started,
                 records,
                 archive,
-                ref,
+                start.reference_point,
                 stop,
                 f"generation {generation}",
             )

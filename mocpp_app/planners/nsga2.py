@@ -95,13 +95,6 @@ class Nsga2Planner(Planner):
         rng = random.Random(seed)
         started = time.monotonic()
         start = ops.evolution_start(problem, params, rng, n)
-        n_ids, ref, cap, genomes, n_seeded = (
-            start.n_ids,
-            start.reference_point,
-            start.energy_cap,
-            start.genomes,
-            start.n_seeded,
-        )
 
         archive = ops.FrontArchive()
         history = []
@@ -120,7 +113,7 @@ class Nsga2Planner(Planner):
                 raise
             evaluations += len(inds)
             for ind, ev in zip(inds, evs):
-                ind.fitness.values = ops.objectives(ev, cap)
+                ind.fitness.values = ops.objectives(ev, start.energy_cap)
                 ind.record = ops.plan_record(problem, ind, ev)
             archive.add([list(i) for i in inds], [i.record for i in inds])
             return True
@@ -129,8 +122,8 @@ class Nsga2Planner(Planner):
             plans = ops.merge_plans([(list(i), i.record) for i in pop if i.record is not None], archive)
             extra = {
                 "generations": generation,
-                "seeded_initial": n_seeded,
-                "energy_cap": cap,
+                "seeded_initial": start.n_seeded,
+                "energy_cap": start.energy_cap,
                 "population": len(pop),
                 "front_plans_outside_population": len(plans) - len({tuple(i) for i in pop}),
             }
@@ -153,7 +146,7 @@ class Nsga2Planner(Planner):
                 started,
                 [i.record for i in pop],
                 archive,
-                ref,
+                start.reference_point,
                 stop,
                 f"generation {generation}",
             )
@@ -161,7 +154,7 @@ class Nsga2Planner(Planner):
             if callback is not None:
                 callback(prog)
 
-        pop = [creator.MocppPlan(g) for g in genomes]
+        pop = [creator.MocppPlan(g) for g in start.genomes]
         if stop.cancel.is_set() or not evaluate(pop):
             return finish([], 0, True)
         pop = tools.selNSGA2(pop, n)  # assigns crowding distances for the first tournament
@@ -176,10 +169,10 @@ class Nsga2Planner(Planner):
                     offspring[i][:], offspring[i + 1][:] = a, b
             for ind in offspring:
                 if rng.random() < params["p_mutation"]:
-                    ind[:] = ops.mutate(rng, ind, n_ids)
+                    ind[:] = ops.mutate(rng, ind, start.n_ids)
             changed = []
             for ind, parent in zip(offspring, parents):
-                ind[:] = ops.repair(rng, ind, n_ids)
+                ind[:] = ops.repair(rng, ind, start.n_ids)
                 if list(ind) != parent:  # unchanged clones keep their fitness: not re-evaluated
                     del ind.fitness.values
                     ind.record = None
