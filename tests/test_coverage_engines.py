@@ -155,3 +155,45 @@ def test_two_raster_engines_in_one_process_do_not_disturb_each_other(sphere):
     assert np.array_equal(first.visible(views), expected)
     assert len(second.visible(look_along_x(CameraSpec("h", 0.0, resolution=32), eyes=((-3.0, 0, 0),)))) > 0
     assert np.array_equal(first.visible(views), expected)
+
+
+def test_scan_rectangle_holds_every_drawn_pixel():
+    """The ID buffer is scanned only inside the rectangle the drawn chunks can reach: render the ssiv
+    from poses near and far, some chunks straddling the near plane, and look for IDs outside it."""
+    import moderngl
+
+    from mocpp_app.coverage.raster import BOTH_SIDES, RasterEngine, look_at, perspective
+    from mocpp_app.geometry.structure import load_structure
+
+    ssiv = load_structure("ssiv")
+    engine = RasterEngine(ssiv.vertices, ssiv.faces, mode="single")
+    cam = CameraSpec("h", 0.0, resolution=128)
+    rng = np.random.default_rng(3)
+    away = rng.normal(size=(40, 3)) * [1.0, 1.0, 0.3]
+    away /= np.linalg.norm(away, axis=1, keepdims=True)
+    eyes = ssiv.centre + away * rng.uniform(1.0, 9.0, size=(40, 1))
+    forward = ssiv.centre + rng.normal(size=(40, 3)) - eyes
+    forward[:, 2] = 0.0
+    forward /= np.linalg.norm(forward, axis=1, keepdims=True)
+    views = CameraViews(cam, eyes, forward, np.tile([0.0, 0.0, 1.0], (40, 1)))
+    in_view, rects = engine._cull(views)
+    ids, fbo = engine._target(cam.resolution)
+    proj = perspective(cam.tan_half_fov, cam.near, cam.far)
+    drawn = partial = 0
+    with engine.ctx:
+        engine.ctx.enable(moderngl.DEPTH_TEST)
+        for k in range(len(views)):
+            chunks = np.flatnonzero(in_view[k])
+            if len(chunks) == 0:
+                continue
+            fbo.use()
+            fbo.clear(color=(0, 0, 0, 0), depth=1.0)
+            mvp = (proj @ look_at(eyes[k], forward[k], views.up[k])).T.astype("f4").tobytes()
+            engine._draw(engine._id, mvp, engine._runs(chunks), BOTH_SIDES)
+            image = np.frombuffer(ids.read(), dtype="<u4").reshape(cam.resolution, cam.resolution)
+            rows, cols = np.nonzero(image)  # row = window y (GL reads bottom-up), col = window x
+            x0, y0, x1, y1 = rects[k]
+            assert ((cols >= x0) & (cols < x1) & (rows >= y0) & (rows < y1)).all()
+            drawn += len(rows) > 0
+            partial += (x1 - x0) * (y1 - y0) < cam.resolution**2
+    assert drawn >= 10 and partial >= 5  # the check saw real images and rectangles that cut something

@@ -82,14 +82,37 @@ def test_ring_plan_scores(sphere, sphere_problem):
     assert sphere_problem.positions(ids)[0].shape == (3, 3)  # consecutive duplicate dropped
 
 
-def test_default_workers_one_for_raster_cores_for_embree():
+def test_default_workers_follow_where_the_rendering_runs():
     import os
 
+    from mocpp_app.coverage.raster import software_gl
     from mocpp_app.coverage.service import default_workers
 
-    assert default_workers("raster") == 1  # the GL driver already uses every core
-    assert default_workers("auto") == 1  # GL exists here (CI checks it)
-    assert default_workers("embree") == max(1, min(os.cpu_count() or 1, 8))
+    cores = max(1, min(os.cpu_count() or 1, 8))
+    # On GL in software (llvmpipe, as in CI) one single-threaded worker per core; on a GPU one.
+    expected = cores if software_gl() else 1
+    assert default_workers("raster") == expected
+    assert default_workers("auto") == expected  # GL exists here (CI checks it)
+    assert default_workers("embree") == cores
+
+
+def test_split_frames_hands_every_frame_out_once():
+    from mocpp_app.coverage.service import split_frames
+    from mocpp_app.coverage.views import edge_views
+    from mocpp_app.settings import ModelSettings
+
+    cams = ModelSettings().cameras()
+    ends = [([0.0, 0, 0], [9.0, 0, 0]), ([0.0, 5, 0], [0.0, 5, 1]), ([3.0, 3, 3], [3.0, 30, 3])]
+    groups = [edge_views(np.array(a), np.array(b), cams, np.zeros(3), 2.0) for a, b in ends]
+    sizes = [sum(len(v) for v in g) for g in groups]
+    for n in (1, 2, 3, 8, 100):
+        pieces = split_frames(groups, n)
+        lengths = [sum(len(v) for _, g in p for v in g) for p in pieces]
+        assert sum(lengths) == sum(sizes) and max(lengths) - min(lengths[:-1] or lengths) <= 1
+        assert len(pieces) <= n
+        for i, group in enumerate(groups):  # each group's eyes come back complete and in order
+            got = [v.eyes for p in pieces for j, g in p if j == i for v in g]
+            assert np.array_equal(np.concatenate(got), np.concatenate([v.eyes for v in group]))
 
 
 def test_worker_processes_give_the_same_sets_as_in_process(sphere):

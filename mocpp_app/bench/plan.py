@@ -31,6 +31,7 @@ def register(bsub) -> None:
 
 def run(args) -> int:
     from mocpp_app.analysis.hypervolume import hypervolume, reference_point
+    from mocpp_app.bench._host import cpu_share_line, cpu_times
     from mocpp_app.commands.progress import PlanProgressBar
     from mocpp_app.planners.base import Termination
     from mocpp_app.planners.runner import execute
@@ -46,10 +47,10 @@ def run(args) -> int:
         else:
             params = {"evaluations": args.evaluations, "seeded": args.seeded}
             term = Termination(max_evaluations=args.evaluations)
-        t1 = time.perf_counter()
+        t1, cpu0 = time.perf_counter(), cpu_times()
         with PlanProgressBar(f"bench {args.planner} {problem.structure.name}", args.quiet) as bar:
             result, doc = execute(problem, args.planner, params, args.seed, term, bar)
-        wall = time.perf_counter() - t1
+        wall, cpu1 = time.perf_counter() - t1, cpu_times()
         edges = problem.visibility.edges_computed
         hits, misses = problem.cache.hits, problem.cache.misses
         vis_s = problem.visibility.seconds
@@ -72,6 +73,7 @@ def run(args) -> int:
         f"planner {args.planner} seeded {args.seeded} seed {args.seed}"
         f" generations {result.extra.get('generations', '-')}",
         f"wall_s {wall:.1f}",
+        cpu_share_line(cpu0, cpu1) + " (steal: time the hypervisor gave to others)",
         f"reference_point_s {t_ref:.2f}",
         f"real_evaluations {result.evaluations}",
         f"distinct_edges_computed {edges}",

@@ -73,19 +73,21 @@ void main() {
 """
 
 # One invocation scans a 16-pixel row strip and sets a bit only where the ID changes: atomics on the
-# same word from every pixel of a large triangle serialise badly (4x slower on llvmpipe).
+# same word from every pixel of a large triangle serialise badly (4x slower on llvmpipe). Only the
+# pixel rectangle origin..stop that the drawn chunks can reach is scanned (the rest is background).
 MARK_SHADER = """
 #version 430
 layout(local_size_x = 8, local_size_y = 32) in;
 layout(r32ui, binding = 0) readonly uniform uimage2D ids;
 layout(std430, binding = 1) buffer Seen { uint bits[]; };
+uniform ivec2 origin;
+uniform ivec2 stop;
 void main() {
-    int y = int(gl_GlobalInvocationID.y);
-    int x0 = int(gl_GlobalInvocationID.x) * 16;
-    ivec2 size = imageSize(ids);
-    if (y >= size.y) return;
+    int y = origin.y + int(gl_GlobalInvocationID.y);
+    int x0 = origin.x + int(gl_GlobalInvocationID.x) * 16;
+    if (y >= stop.y) return;
     uint last = 0u;
-    for (int x = x0; x < min(x0 + 16, size.x); ++x) {
+    for (int x = x0; x < min(x0 + 16, stop.x); ++x) {
         uint id = imageLoad(ids, ivec2(x, y)).r;
         if (id != last && id != 0u) { uint j = id - 1u; atomicOr(bits[j >> 5], 1u << (j & 31u)); }
         last = id;
@@ -100,7 +102,7 @@ MODES = ("auto", "single", "culled", "prepass")
 # front face wins a silhouette tie (prepass, culled); or every face in one pass (single).
 SIDES = (("back", (0.0, 0.0)), ("front", (1.0, 4.0)))
 BOTH_SIDES = ((None, (0.0, 0.0)),)
-_gl_ok: bool | None = None
+_renderer: str | None = None  # "" once GL was found missing
 
 
 def create_context():
@@ -113,15 +115,28 @@ def create_context():
         raise MocppError(f"no OpenGL 4.3 context through EGL ({str(exc).splitlines()[0][:100]})") from None
 
 
-def gl_available() -> bool:
-    global _gl_ok
-    if _gl_ok is None:
+def gl_renderer() -> str | None:
+    """Name of the GL renderer (e.g. 'llvmpipe (LLVM 15.0.6, 256 bits)' or a GPU's); None without GL."""
+    global _renderer
+    if _renderer is None:
         try:
-            create_context().release()
-            _gl_ok = True
+            ctx = create_context()
         except MocppError:
-            _gl_ok = False
-    return _gl_ok
+            _renderer = ""
+        else:
+            _renderer = ctx.info.get("GL_RENDERER", "unknown")
+            ctx.release()
+    return _renderer or None
+
+
+def gl_available() -> bool:
+    return gl_renderer() is not None
+
+
+def software_gl() -> bool:
+    """True when GL runs on the CPU (Mesa's llvmpipe/softpipe): then one render thread per process."""
+    name = (gl_renderer() or "").lower()
+    return "llvmpipe" in name or "softpipe" in name
 
 
 def perspective(tan_half: float, near: float, far: float) -> np.ndarray:
@@ -215,16 +230,34 @@ class RasterEngine:
                 self._targets[n] = (None, self.ctx.framebuffer(depth_attachment=depth))
         return self._targets[n]
 
-    def _chunks_in_view(self, views: CameraViews, k: int) -> np.ndarray:
+    def _cull(self, views: CameraViews) -> tuple[np.ndarray, np.ndarray]:
+        """For all K poses at once: which chunks can intersect each frustum (K, C) bool, and a pixel
+        rectangle (x0, y0, x1, y1) per pose (K, 4) that holds every fragment those chunks can make.
+
+        A chunk is a sphere (centre c, radius r); at view depth z' in [max(z - r, near), min(z + r,
+        far)] its points have x' in [x - r, x + r], which bounds x'/z' (and y'/z') from the sphere."""
         cam = views.camera
-        v = self.chunk_centre - views.eyes[k]
-        r = self.chunk_radius
-        z = v @ views.forward[k]
-        slack = r * np.sqrt(1.0 + cam.tan_half_fov**2)
+        t, n = cam.tan_half_fov, cam.resolution
+        v = self.chunk_centre[None, :, :] - views.eyes[:, None, :]  # (K, C, 3)
+        r = self.chunk_radius[None, :]
+        z = np.einsum("kcj,kj->kc", v, views.forward)
+        slack = r * np.sqrt(1.0 + t * t)
         ok = (z > cam.near - r) & (z < cam.far + r)
-        ok &= np.abs(v @ views.right[k]) <= z * cam.tan_half_fov + slack
-        ok &= np.abs(v @ views.up[k]) <= z * cam.tan_half_fov + slack
-        return np.flatnonzero(ok)
+        z_lo = np.maximum(z - r, cam.near)
+        z_hi = np.maximum(np.minimum(z + r, cam.far), z_lo)
+        across = [np.einsum("kcj,kj->kc", v, axis) for axis in (views.right, views.up)]
+        for u in across:
+            ok &= np.abs(u) <= z * t + slack
+        rect = np.empty((len(views), 4), dtype=np.int64)
+        for u, (lo_col, hi_col) in zip(across, ((0, 2), (1, 3))):
+            hi = np.where(u + r >= 0, (u + r) / z_lo, (u + r) / z_hi)
+            lo = np.where(u - r <= 0, (u - r) / z_lo, (u - r) / z_hi)
+            hi = np.where(ok, hi, -np.inf).max(axis=1, initial=-np.inf)
+            lo = np.where(ok, lo, np.inf).min(axis=1, initial=np.inf)
+            # NDC -> window pixels, one pixel of margin for rounding (GL computes in float32).
+            rect[:, lo_col] = np.clip(np.floor((np.maximum(lo / t, -1.0) + 1.0) * 0.5 * n) - 1, 0, n)
+            rect[:, hi_col] = np.clip(np.ceil((np.minimum(hi / t, 1.0) + 1.0) * 0.5 * n) + 1, 0, n)
+        return ok, rect
 
     def visible(self, views: list[CameraViews]) -> np.ndarray:
         # Several engines (contexts) can live in one process: make ours current first.
@@ -241,8 +274,9 @@ class RasterEngine:
             cam = group.camera
             ids, fbo = self._target(cam.resolution)
             proj = perspective(cam.tan_half_fov, cam.near, cam.far)
+            in_view, rects = self._cull(group)
             for k in range(len(group)):
-                chunks = self._chunks_in_view(group, k)
+                chunks = np.flatnonzero(in_view[k])
                 self.frames_rendered += 1
                 if len(chunks) == 0:
                     continue
@@ -260,7 +294,10 @@ class RasterEngine:
                     fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
                     self._draw(self._id, mvp, runs, BOTH_SIDES if self.mode == "single" else SIDES)
                     ids.bind_to_image(0, read=True, write=False)
-                    self._mark.run((cam.resolution + 127) // 128, (cam.resolution + 31) // 32, 1)
+                    x0, y0, x1, y1 = (int(c) for c in rects[k])
+                    self._mark["origin"].value = (x0, y0)
+                    self._mark["stop"].value = (x1, y1)
+                    self._mark.run((x1 - x0 + 127) // 128, (y1 - y0 + 31) // 32, 1)
         ctx.memory_barrier()
         bits = np.frombuffer(self._bits.read(), dtype="<u4")
         seen = np.unpackbits(bits.view(np.uint8), bitorder="little")[: self.n_pieces].astype(bool)

@@ -1,8 +1,10 @@
 """Computes visible sets of camera-view groups (an edge's snapshots, a waypoint's headings), in this
 process or in a pool of worker processes.
 
-Each worker builds its own engine (and GL context) once; the parent sends camera poses and gets back
-sorted uint32 ID arrays. moderngl holds the GIL, so processes are how both cores work.
+Each worker builds its own engine (and GL context) once; the parent cuts the batch's frames into
+pieces of similar size (an edge's frames may go to several workers), sends camera poses and gets back
+sorted uint32 ID arrays, which it unites per group. moderngl holds the GIL, so processes are how
+several cores work.
 """
 
 from __future__ import annotations
@@ -21,11 +23,14 @@ from mocpp_app.settings import ModelSettings
 
 ViewGroup = list[CameraViews]  # everything one visible set is the union over
 _worker: dict = {}
+_EMPTY = np.zeros(0, dtype=np.uint32)
 
 
-def _init_worker(vertices: np.ndarray, faces: np.ndarray, engine_name: str) -> None:
+def _init_worker(vertices: np.ndarray, faces: np.ndarray, engine_name: str, gl_threads: int) -> None:
     # Ctrl-C reaches the whole process group: the parent cancels cleanly, workers must not die mid-batch.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Mesa's llvmpipe reads this when the context is made; GPU drivers ignore it.
+    os.environ.setdefault("LP_NUM_THREADS", str(gl_threads))
     _worker["engine"] = make_engine(engine_name, vertices, faces)
 
 
@@ -35,22 +40,47 @@ def _render(engine: CoverageEngine, groups: list[ViewGroup]) -> tuple[list[np.nd
     return sets, engine.frames_rendered - before
 
 
-def _work(groups: list[ViewGroup]) -> tuple[list[np.ndarray], int]:
-    return _render(_worker["engine"], groups)
+def _work(piece: list[tuple[int, ViewGroup]]) -> tuple[list[tuple[int, np.ndarray]], int]:
+    sets, frames = _render(_worker["engine"], [group for _, group in piece])
+    return [(i, ids) for (i, _), ids in zip(piece, sets)], frames
+
+
+def split_frames(groups: list[ViewGroup], pieces: int) -> list[list[tuple[int, ViewGroup]]]:
+    """Cut the groups' frames, in order, into about `pieces` runs of equal length; each run is a list
+    of (group index, the part of that group in the run)."""
+    total = sum(len(v) for g in groups for v in g)
+    quota = max(1, -(-total // max(1, pieces)))
+    out: list[list[tuple[int, ViewGroup]]] = []
+    current: dict[int, ViewGroup] = {}
+    room = quota
+    for i, group in enumerate(groups):
+        for views in group:
+            start = 0
+            while start < len(views):
+                take = min(room, len(views) - start)
+                current.setdefault(i, []).append(views.part(start, start + take))
+                start += take
+                room -= take
+                if room == 0:
+                    out.append(list(current.items()))
+                    current, room = {}, quota
+    if current:
+        out.append(list(current.items()))
+    return out
 
 
 def default_workers(engine: str = "auto") -> int:
-    """Worker processes that pay off: one for the raster engine, whose GL driver (Mesa's llvmpipe, or a
-    GPU) already spreads one context over every core (measured: 2 processes ran 5-15% slower than one),
-    and one per core for embree ray casting."""
-    if engine.startswith("raster"):
-        return 1
-    if engine == "auto":
-        from mocpp_app.coverage.raster import gl_available
+    """Worker processes that pay off: one per core (up to 8) for embree ray casting and for GL running
+    on the CPU, each worker then rendering with one thread (llvmpipe, measured on manifold frames:
+    two 1-thread processes 8.6 ms per frame, one 2-thread process 9.0-10.0, two 2-thread ones 10.9);
+    one for a GPU, which a single context already keeps busy."""
+    cores = max(1, min(os.cpu_count() or 1, 8))
+    if engine.startswith("raster") or engine == "auto":
+        from mocpp_app.coverage.raster import gl_available, software_gl
 
         if gl_available():
-            return 1
-    return max(1, min(os.cpu_count() or 1, 8))
+            return cores if software_gl() else 1
+    return cores
 
 
 class VisibilityService:
@@ -95,25 +125,30 @@ class VisibilityService:
         t0 = time.perf_counter()
         if not groups:
             return []
-        if self.workers == 1 or len(groups) < 2 * self.workers:
+        if self.workers == 1:
             out, frames = _render(self.engine, groups)
         else:
             if self._pool is None:
                 ctx = multiprocessing.get_context("spawn")  # never fork a process holding a GL context
+                threads = max(1, (os.cpu_count() or 1) // self.workers)
                 self._pool = ProcessPoolExecutor(
-                    self.workers, ctx, _init_worker, (*self._mesh, self.engine_name)
+                    self.workers, ctx, _init_worker, (*self._mesh, self.engine_name, threads)
                 )
-            # Interleave so every worker gets a similar mix of long and short groups.
-            n = min(len(groups), self.workers * 4)
-            results = list(self._pool.map(_work, [groups[i::n] for i in range(n)]))
-            out = [None] * len(groups)
+            # More pieces than workers: frames differ in cost (an empty view is nearly free), and a
+            # worker that finishes early takes the next piece.
+            parts: list[list[np.ndarray]] = [[] for _ in groups]
             frames = 0
-            for i, (sets, f) in enumerate(results):
-                out[i::n] = sets
+            for results, f in self._pool.map(_work, split_frames(groups, 4 * self.workers)):
+                for i, ids in results:
+                    parts[i].append(ids)
                 frames += f
+            out = [
+                p[0] if len(p) == 1 else np.unique(np.concatenate(p)).astype(np.uint32) if p else _EMPTY
+                for p in parts
+            ]
         self.frames_rendered += frames
         self.seconds += time.perf_counter() - t0
-        return out  # type: ignore[return-value]
+        return out
 
     def close(self) -> None:
         if self._pool is not None:

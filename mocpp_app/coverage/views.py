@@ -28,6 +28,10 @@ class CameraViews:
     def __len__(self) -> int:
         return len(self.eyes)
 
+    def part(self, start: int, stop: int) -> CameraViews:
+        """Poses start..stop-1 (to split a long run of frames between workers)."""
+        return CameraViews(self.camera, self.eyes[start:stop], self.forward[start:stop], self.up[start:stop])
+
 
 def snapshot_positions(a: np.ndarray, b: np.ndarray, spacing: float) -> np.ndarray:
     """Evenly spaced points from a to b, at most `spacing` apart, both ends included (symmetric in a, b)."""

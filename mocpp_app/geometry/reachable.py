@@ -62,13 +62,7 @@ def waypoint_views(problem, points: np.ndarray, headings: int = 8) -> list[Camer
 
 
 def _chunks(views: list[CameraViews], size: int) -> list[list[CameraViews]]:
-    parts = []
-    for v in views:
-        for s in range(0, len(v), size):
-            parts.append(
-                [CameraViews(v.camera, v.eyes[s : s + size], v.forward[s : s + size], v.up[s : s + size])]
-            )
-    return parts
+    return [[v.part(s, s + size)] for v in views for s in range(0, len(v), size)]
 
 
 def _key(problem, headings: int) -> str:
@@ -126,8 +120,6 @@ def _fraction(problem, mask: np.ndarray) -> float:
 def _compute(problem, headings: int) -> np.ndarray:
     views = waypoint_views(problem, problem.grid.points, headings)
     mask = np.zeros(problem.structure.triangles, dtype=bool)
-    vis = problem.visibility
-    size = 256 if vis.workers <= 1 else max(16, int(np.ceil(sum(len(v) for v in views) / (4 * vis.workers))))
-    for ids in vis.visible_sets(_chunks(views, size)):
+    for ids in problem.visibility.visible_sets(_chunks(views, 256)):
         mask[ids] = True
     return mask
