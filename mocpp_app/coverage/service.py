@@ -134,11 +134,14 @@ class VisibilityService:
                 self._pool = ProcessPoolExecutor(
                     self.workers, ctx, _init_worker, (*self._mesh, self.engine_name, threads)
                 )
-            # More pieces than workers: frames differ in cost (an empty view is nearly free), and a
-            # worker that finishes early takes the next piece.
+            # Up to 4 pieces per worker: frames differ in cost (an empty view is nearly free) and a
+            # worker that finishes early takes the next piece; but no piece under ~32 frames, where
+            # the per-piece costs (messages, reading the bitset back) would show.
+            total = sum(len(v) for g in groups for v in g)
+            pieces = min(4 * self.workers, max(self.workers, total // 32))
             parts: list[list[np.ndarray]] = [[] for _ in groups]
             frames = 0
-            for results, f in self._pool.map(_work, split_frames(groups, 4 * self.workers)):
+            for results, f in self._pool.map(_work, split_frames(groups, pieces)):
                 for i, ids in results:
                     parts[i].append(ids)
                 frames += f
