@@ -20,7 +20,7 @@ from mocpp_app.coverage.service import VisibilityService
 from mocpp_app.energy import path_energy
 from mocpp_app.errors import MocppError
 from mocpp_app.geometry.distance import MeshDistance
-from mocpp_app.geometry.grid import CandidateGrid, build_grid
+from mocpp_app.geometry.grid import CandidateGrid, build_grid, enclosed
 from mocpp_app.geometry.headings import look_directions, yaw_degrees
 from mocpp_app.geometry.structure import Structure
 from mocpp_app.settings import ModelSettings
@@ -90,6 +90,13 @@ class InspectionProblem:
     def grid(self) -> CandidateGrid:
         return build_grid(self.structure, self.settings, self.distance)
 
+    @cached_property
+    def ray_scene(self):
+        """Embree scene of the structure (enclosure tests of free waypoints)."""
+        from mocpp_app.coverage.raycast import RayScene
+
+        return RayScene(self.structure.vertices, self.structure.faces)
+
     @property
     def collision_penalty(self) -> float:
         return self.settings.collision_factor * self.structure.longest_side
@@ -142,6 +149,11 @@ class InspectionProblem:
             pa = np.array([missing[k][0] for k in mk])
             pb = np.array([missing[k][1] for k in mk])
             clear = self.distance.segments_clear(pa, pb, self.settings.safety_buffer)
+            # An edge inside a body (far from its walls) collides too: the robot cannot be there, and
+            # the coverage engine may assume every camera is outside the bodies (back-face culling).
+            ends = np.concatenate([pa[clear], pb[clear]])
+            inside = enclosed(self.structure, ends, self.ray_scene).reshape(2, -1).any(axis=0)
+            clear[np.flatnonzero(clear)[inside]] = False
             todo = [i for i in range(len(mk)) if clear[i]]
             sets = self.visibility.compute([(pa[i], pb[i]) for i in todo])
             empty = np.zeros(0, dtype=np.uint32)

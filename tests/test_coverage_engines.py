@@ -166,7 +166,7 @@ def test_scan_rectangle_holds_every_drawn_pixel():
     from mocpp_app.geometry.structure import load_structure
 
     ssiv = load_structure("ssiv")
-    engine = RasterEngine(ssiv.vertices, ssiv.faces, mode="single")
+    engine = RasterEngine(ssiv.vertices, ssiv.faces, mode="single", cull_back=False)
     cam = CameraSpec("h", 0.0, resolution=128)
     rng = np.random.default_rng(3)
     away = rng.normal(size=(40, 3)) * [1.0, 1.0, 0.3]
@@ -197,3 +197,46 @@ def test_scan_rectangle_holds_every_drawn_pixel():
             drawn += len(rows) > 0
             partial += (x1 - x0) * (y1 - y0) < cam.resolution**2
     assert drawn >= 10 and partial >= 5  # the check saw real images and rectangles that cut something
+
+
+def test_closed_outward_meshes_are_recognised():
+    from mocpp_app.geometry.structure import closed_outward
+
+    box = trimesh.creation.box(extents=(1, 2, 3))
+    assert closed_outward(box.vertices, box.faces)
+    soup = box.triangles.reshape(-1, 3)  # unshared vertices, as an STL stores them
+    assert closed_outward(soup, np.arange(len(soup)).reshape(-1, 3))
+    assert not closed_outward(box.vertices, box.faces[:, ::-1])  # inside out
+    cube = trimesh.creation.box(extents=(1, 1, 1)).apply_translation([5, 0, 0])
+    two = trimesh.util.concatenate([box, cube])
+    flipped = two.faces.copy()
+    flipped[len(box.faces) :] = flipped[len(box.faces) :, ::-1]
+    assert closed_outward(two.vertices, two.faces) and not closed_outward(two.vertices, flipped)
+    assert not closed_outward(box.vertices, box.faces[1:])  # a hole
+    plane = plane_mesh(1.0, 1.0, 2)
+    assert not closed_outward(plane.vertices, plane.faces)
+
+
+@pytest.mark.parametrize("mode", RASTER_MODES)
+def test_front_faces_only_see_what_both_sides_see_on_closed_meshes(sphere, mode):
+    """Culling back faces of a closed outward mesh changes nothing seen from outside it (at most a
+    tie pixel on a silhouette); planners only render edges outside the bodies."""
+    from mocpp_app.bench.coverage import random_clear_edges
+    from mocpp_app.coverage.raster import RasterEngine
+    from mocpp_app.geometry.structure import load_structure
+    from mocpp_app.problem import InspectionProblem
+
+    settings = ModelSettings(resolution=256)
+    for structure in (sphere, load_structure("ssiv")):
+        culled = RasterEngine(structure.vertices, structure.faces, mode=mode)
+        both = RasterEngine(structure.vertices, structure.faces, mode=mode, cull_back=False)
+        assert culled.cull_back and not both.cull_back
+        areas = structure.face_areas
+        same = differ = 0.0
+        a, b = random_clear_edges(InspectionProblem(structure, settings), 6, 2)
+        for p, q in zip(a, b):
+            views = edge_views(p, q, settings.cameras(), structure.centre, settings.snapshot_spacing)
+            x, y = culled.visible(views), both.visible(views)
+            same += areas[np.intersect1d(x, y)].sum()
+            differ += areas[np.setxor1d(x, y)].sum()
+        assert same > 0 and differ <= 1e-3 * same

@@ -127,3 +127,11 @@ def test_worker_processes_give_the_same_sets_as_in_process(sphere):
             sets[workers] = p.visibility.compute(list(zip(a, b)))
     assert all(np.array_equal(x, y) for x, y in zip(sets[1], sets[2]))
     assert all(len(x) > 0 for x in sets[1])
+
+
+def test_an_edge_inside_the_structure_collides(sphere_problem):
+    # Both ends 4 m from the centre of the r = 10 sphere: far from its wall, but inside the body.
+    ev = sphere_problem.evaluate(np.array([[0.0, -4.0, 10.0], [0.0, 4.0, 10.0]]))
+    assert ev.collisions == 1 and ev.covered.sum() == 0
+    outside = sphere_problem.evaluate(np.array([[14.0, -4.0, 10.0], [14.0, 4.0, 10.0]]))
+    assert outside.collisions == 0 and outside.covered.sum() > 0

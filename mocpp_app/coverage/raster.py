@@ -2,18 +2,23 @@
 
 The bitset stays on the GPU across all views of an edge, so only n_faces/8 bytes are read back per
 edge. Faces are sorted into spatial chunks; a view draws only the chunks that can intersect its
-frustum (depth <= far). Two ways to mark a frame, chosen per mesh (both exact up to depth ties):
+frustum (depth <= far). When every body of the mesh is closed and faces outward (the bundled
+structures are), only front faces are drawn: seen from outside, a back face is always behind a front
+face (measured 1.5x faster per frame on ssiv and manifold). Otherwise both sides are drawn, and a
+front face wins a depth tie with a back face, as in ray casting. Two ways to mark a frame, chosen per
+mesh (both exact up to depth ties):
 
-- ``single`` (geometry-heavy meshes): one pass without culling writes gl_PrimitiveID into an R32UI
-  buffer (back faces pushed a hair behind, so a front face wins a silhouette tie as in ray casting),
-  then a compute shader scans the buffer and sets the bits.
-- ``culled``: the same ID buffer drawn in two culled passes (front faces, then back faces with a
-  polygon offset): twice the geometry, but early depth tests (``single`` writes gl_FragDepth).
+- ``single`` (geometry-heavy meshes): one pass writes gl_PrimitiveID into an R32UI buffer (with both
+  sides, back faces are pushed a hair behind in the fragment shader), then a compute shader scans
+  the pixel rectangle the drawn chunks can reach and sets the bits.
+- ``culled``: the same ID buffer, drawing both sides as two culled passes (front faces, then back
+  faces with a polygon offset) rather than one: twice the geometry, but early depth tests. With
+  front faces only it is the same as ``single``.
 - ``prepass`` (light meshes, where the frame is pixel-bound): a depth-only pass, then the same
   geometry again with depth test EQUAL and early fragment tests, where each visible fragment sets its
   triangle's bit directly; no ID buffer and no scan (1.6x faster per frame on the sphere), but it
-  draws the geometry four times (front and back faces culled separately, so polygon offset breaks
-  ties), which costs more than the scan once a frame draws thousands of triangles.
+  draws the geometry twice per side, which costs more than the scan once a frame draws thousands of
+  triangles.
 
 moderngl holds the GIL: use one engine per process to use several cores.
 """
@@ -99,9 +104,11 @@ void main() {
 PREPASS_MAX_PIECES = 8192
 MODES = ("auto", "single", "culled", "prepass")
 # Draw passes as (face culled, polygon offset): front faces, then back faces pushed a hair behind so a
-# front face wins a silhouette tie (prepass, culled); or every face in one pass (single).
+# front face wins a silhouette tie (prepass, culled); every face in one pass (single); or, for closed
+# outward meshes, front faces only (every mode).
 SIDES = (("back", (0.0, 0.0)), ("front", (1.0, 4.0)))
 BOTH_SIDES = ((None, (0.0, 0.0)),)
+FRONT_ONLY = SIDES[:1]
 _renderer: str | None = None  # "" once GL was found missing
 
 
@@ -175,8 +182,11 @@ class RasterEngine:
         chunk_size: float | None = None,
         max_edge: float = 2.5,
         mode: str = "auto",
+        cull_back: bool | None = None,
     ) -> None:
+        """`cull_back` None: cull back faces when every body is closed and outward (closed_outward)."""
         from mocpp_app.geometry.distance import bisect_to_size
+        from mocpp_app.geometry.structure import closed_outward
 
         if mode not in MODES:
             raise MocppError(f"unknown raster mode {mode!r}; use one of {', '.join(MODES)}")
@@ -193,6 +203,11 @@ class RasterEngine:
         if mode == "auto":
             mode = "prepass" if self.n_pieces <= PREPASS_MAX_PIECES else "single"
         self.mode = mode
+        self.cull_back = closed_outward(vertices, faces) if cull_back is None else bool(cull_back)
+        if self.cull_back:
+            self._passes = FRONT_ONLY
+        else:
+            self._passes = BOTH_SIDES if mode == "single" else SIDES
         ends = np.r_[starts[1:], len(pieces)]
         self.chunk_start, self.chunk_count = starts, ends - starts
         sorted_tri = pieces[order]
@@ -206,7 +221,8 @@ class RasterEngine:
 
         self._vbo = self.ctx.buffer(sorted_tri.astype("f4").tobytes())
         if self.mode != "prepass":
-            self._id = self._program(ID_FRAGMENT_SHADER if mode == "single" else CULLED_ID_FRAGMENT_SHADER)
+            both_in_one = self._passes is BOTH_SIDES  # back faces lose ties in the shader
+            self._id = self._program(ID_FRAGMENT_SHADER if both_in_one else CULLED_ID_FRAGMENT_SHADER)
             self._mark = self.ctx.compute_shader(MARK_SHADER)
         else:
             self._depth = self._program(DEPTH_FRAGMENT_SHADER)
@@ -286,13 +302,13 @@ class RasterEngine:
                 self._bits.bind_to_storage_buffer(1)
                 if self.mode == "prepass":
                     fbo.clear(depth=1.0)
-                    self._draw(self._depth, mvp, runs, SIDES)
+                    self._draw(self._depth, mvp, runs, self._passes)
                     ctx.depth_func = "=="
-                    self._draw(self._marking, mvp, runs, SIDES)
+                    self._draw(self._marking, mvp, runs, self._passes)
                     ctx.depth_func = "<"
                 else:
                     fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
-                    self._draw(self._id, mvp, runs, BOTH_SIDES if self.mode == "single" else SIDES)
+                    self._draw(self._id, mvp, runs, self._passes)
                     ids.bind_to_image(0, read=True, write=False)
                     x0, y0, x1, y1 = (int(c) for c in rects[k])
                     self._mark["origin"].value = (x0, y0)

@@ -20,6 +20,24 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf")
 MAX_UPLOAD_BYTES = 64 * 1024 * 1024
 
 
+def closed_outward(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """True if every body of the mesh is a closed surface wound consistently with outward normals.
+
+    Then a ray from any point outside the bodies enters one through a front face before it can meet
+    a back face, so renderers may cull back faces without changing what is seen. Tried on the faces
+    as indexed (bodies that touch keep their own vertices) and, failing that, with coincident
+    vertices merged (a triangle soup, as STL stores it)."""
+    for merge in (False, True):
+        mesh = trimesh.Trimesh(vertices, faces, process=merge, validate=False)
+        if len(mesh.faces) == 0 or not (mesh.is_watertight and mesh.is_winding_consistent):
+            continue
+        body = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+        tri = mesh.triangles
+        signed_volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
+        return bool((np.bincount(body, weights=signed_volume) > 0).all())
+    return False
+
+
 @dataclass(frozen=True, eq=False)
 class Structure:
     """A validated triangle mesh (z up, metres) with the derived quantities the model uses."""
