@@ -46,7 +46,8 @@ def add_settings_options(parser: argparse.ArgumentParser) -> None:
         "--workers",
         type=int,
         default=None,
-        help="coverage worker processes (default: 1 for raster, its driver uses all cores; cores for embree)",
+        help="coverage worker processes (default: one per core for embree and for GL on the CPU, each"
+        " rendering with one thread; 1 on a GPU)",
     )
 
 
