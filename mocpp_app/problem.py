@@ -20,7 +20,7 @@ from mocpp_app.coverage.service import VisibilityService
 from mocpp_app.energy import path_energy
 from mocpp_app.errors import MocppError
 from mocpp_app.geometry.distance import MeshDistance
-from mocpp_app.geometry.grid import CandidateGrid, build_grid, enclosed
+from mocpp_app.geometry.grid import CandidateGrid, build_grid
 from mocpp_app.geometry.headings import look_directions, yaw_degrees
 from mocpp_app.geometry.structure import Structure
 from mocpp_app.settings import ModelSettings
@@ -91,11 +91,25 @@ class InspectionProblem:
         return build_grid(self.structure, self.settings, self.distance)
 
     @cached_property
-    def ray_scene(self):
-        """Embree scene of the structure (enclosure tests of free waypoints)."""
+    def _ray_scene(self):
         from mocpp_app.coverage.raycast import RayScene
 
         return RayScene(self.structure.vertices, self.structure.faces)
+
+    def inside_bodies(self, points: np.ndarray) -> np.ndarray:
+        """True for points inside a body of a closed outward mesh: along one of the six axis
+        directions, the first surface met is a back face. All False for other meshes, which have no
+        inside."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(points) == 0 or not self.structure.closed_outward:
+            return np.zeros(len(points), dtype=bool)
+        dirs = np.vstack([np.eye(3), -np.eye(3)])
+        origins = np.repeat(points, len(dirs), axis=0)
+        rays = np.tile(dirs, (len(points), 1))
+        hit = self._ray_scene.first_hit(origins, rays, 0.0, np.inf)
+        normals = self.structure.mesh.face_normals
+        back = (hit >= 0) & (np.einsum("ij,ij->i", normals[np.maximum(hit, 0)], rays) > 0)
+        return back.reshape(len(points), len(dirs)).any(axis=1)
 
     @property
     def collision_penalty(self) -> float:
@@ -152,7 +166,7 @@ class InspectionProblem:
             # An edge inside a body (far from its walls) collides too: the robot cannot be there, and
             # the coverage engine may assume every camera is outside the bodies (back-face culling).
             ends = np.concatenate([pa[clear], pb[clear]])
-            inside = enclosed(self.structure, ends, self.ray_scene).reshape(2, -1).any(axis=0)
+            inside = self.inside_bodies(ends).reshape(2, -1).any(axis=0)
             clear[np.flatnonzero(clear)[inside]] = False
             todo = [i for i in range(len(mk)) if clear[i]]
             sets = self.visibility.compute([(pa[i], pb[i]) for i in todo])

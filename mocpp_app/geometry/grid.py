@@ -65,16 +65,15 @@ def build_grid(structure: Structure, settings: ModelSettings, distance: MeshDist
     return CandidateGrid(points[keep], cells[keep], lo, spacing, shape)  # type: ignore[arg-type]
 
 
-def enclosed(structure: Structure, points: np.ndarray, scene=None) -> np.ndarray:
-    """True for points from which every one of 26 lattice directions hits the mesh (inside or sealed).
-    `scene`: a RayScene of the structure to reuse (built here if None)."""
+def enclosed(structure: Structure, points: np.ndarray) -> np.ndarray:
+    """True for points from which every one of 26 lattice directions hits the mesh (inside or sealed)."""
     from mocpp_app.coverage.raycast import RayScene
 
     if len(points) == 0:
         return np.zeros(0, dtype=bool)
     dirs = np.array([d for d in np.ndindex(3, 3, 3) if d != (1, 1, 1)], dtype=np.float64) - 1.0
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    scene = scene or RayScene(structure.vertices, structure.faces)
+    scene = RayScene(structure.vertices, structure.faces)
     origins = np.repeat(points, len(dirs), axis=0)
     hit = scene.first_hit(origins, np.tile(dirs, (len(points), 1)), 0.0, np.inf) >= 0
     return hit.reshape(len(points), len(dirs)).all(axis=1)

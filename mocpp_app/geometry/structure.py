@@ -53,6 +53,11 @@ class Structure:
     def mesh(self) -> trimesh.Trimesh:
         return trimesh.Trimesh(self.vertices, self.faces, process=False)
 
+    @cached_property
+    def closed_outward(self) -> bool:
+        """Every body closed and wound outward (see closed_outward)."""
+        return closed_outward(self.vertices, self.faces)
+
     @property
     def triangles(self) -> int:
         return len(self.faces)
