@@ -134,11 +134,13 @@ class VisibilityService:
                 self._pool = ProcessPoolExecutor(
                     self.workers, ctx, _init_worker, (*self._mesh, self.engine_name, threads)
                 )
-            # Up to 4 pieces per worker: frames differ in cost (an empty view is nearly free) and a
-            # worker that finishes early takes the next piece; but no piece under ~32 frames, where
-            # the per-piece costs (messages, reading the bitset back) would show.
+            # Pieces of about 16 frames, a multiple of the worker count (at most 8 per worker): frames
+            # differ in cost (an empty view is nearly free), a worker that finishes early takes the
+            # next piece, and the last piece a worker waits for is short. Smaller pieces would let
+            # the per-piece costs (messages, reading the bitset back) show.
             total = sum(len(v) for g in groups for v in g)
-            pieces = min(4 * self.workers, max(self.workers, total // 32))
+            rounds = min(8, max(1, -(-total // (16 * self.workers))))
+            pieces = rounds * self.workers
             parts: list[list[np.ndarray]] = [[] for _ in groups]
             frames = 0
             for results, f in self._pool.map(_work, split_frames(groups, pieces)):
