@@ -104,12 +104,9 @@ class InspectionProblem:
         if len(points) == 0 or not self.structure.closed_outward:
             return np.zeros(len(points), dtype=bool)
         dirs = np.vstack([np.eye(3), -np.eye(3)])
-        origins = np.repeat(points, len(dirs), axis=0)
-        rays = np.tile(dirs, (len(points), 1))
-        hit = self._ray_scene.first_hit(origins, rays, 0.0, np.inf)
-        normals = self.structure.mesh.face_normals
-        back = (hit >= 0) & (np.einsum("ij,ij->i", normals[np.maximum(hit, 0)], rays) > 0)
-        return back.reshape(len(points), len(dirs)).any(axis=1)
+        hit = self._ray_scene.first_hits_from(points, dirs)  # (P, 6)
+        facing = np.einsum("pdj,dj->pd", self.structure.mesh.face_normals[np.maximum(hit, 0)], dirs)
+        return ((hit >= 0) & (facing > 0)).any(axis=1)
 
     @property
     def collision_penalty(self) -> float:

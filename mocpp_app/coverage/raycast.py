@@ -30,3 +30,9 @@ class RayScene:
         return self._scene.run(
             np.ascontiguousarray(origins), np.ascontiguousarray(directions), dists=dists, query="INTERSECT"
         )
+
+    def first_hits_from(self, points: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """(P, D) first-hit triangle IDs (-1 for none) of a ray from every point in every direction."""
+        origins = np.repeat(points, len(directions), axis=0)
+        rays = np.tile(directions, (len(points), 1))
+        return self.first_hit(origins, rays, 0.0, np.inf).reshape(len(points), len(directions))

@@ -74,6 +74,4 @@ def enclosed(structure: Structure, points: np.ndarray) -> np.ndarray:
     dirs = np.array([d for d in np.ndindex(3, 3, 3) if d != (1, 1, 1)], dtype=np.float64) - 1.0
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     scene = RayScene(structure.vertices, structure.faces)
-    origins = np.repeat(points, len(dirs), axis=0)
-    hit = scene.first_hit(origins, np.tile(dirs, (len(points), 1)), 0.0, np.inf) >= 0
-    return hit.reshape(len(points), len(dirs)).all(axis=1)
+    return (scene.first_hits_from(points, dirs) >= 0).all(axis=1)
