@@ -14,7 +14,6 @@ import numpy as np
 from mocpp_app.coverage.views import CameraViews
 from mocpp_app.errors import MocppError
 
-ENGINES = ("raster", "embree")
 # `raster` picks its frame-marking mode per mesh; `raster:MODE` fixes it (for benchmarks and tests).
 RASTER_MODES = ("single", "culled", "prepass")
 ENGINE_CHOICES = ("auto", "raster", *(f"raster:{m}" for m in RASTER_MODES), "embree")
