@@ -101,3 +101,33 @@ def test_circling_planner_scores_equal_evaluate(sphere_problem):
     assert dense.coverage_score < 0.05  # the densest sweep sees nearly everything
     energies = cl.plan_energies(sphere_problem, cl.circling_plans(sphere_problem))
     assert np.allclose(energies, [r.energy for r in result.plans])
+
+
+def test_spirals_descend_through_every_level_one_sector_each(sphere_problem):
+    from mocpp_app.planners.spirals import PHASES, PITCHES, spiral_plans
+
+    p = sphere_problem
+    levels = cl.level_plans(p)
+    spirals = spiral_plans(p)
+    assert len(spirals) == len(PITCHES) * PHASES
+    level_of = {v: k for k, loop in enumerate(levels) for v in loop}
+    centre = p.structure.centre
+    for plan, pitch in zip(spirals, np.repeat(PITCHES, PHASES)):
+        assert all(a != b for a, b in zip(plan, plan[1:]))
+        k = [level_of[v] for v in plan]  # only circling-loop waypoints, top level down
+        assert k == sorted(k, reverse=True) and k[0] == len(levels) - 1
+        # a narrow sector of a small loop may hold no waypoint: at most 2 levels skipped
+        assert len(set(k)) >= len(levels) - 2
+        xy = p.grid.points[plan][:, :2] - centre[:2]
+        turn = np.unwrap(np.arctan2(xy[:, 1], xy[:, 0]))
+        # one sector of 2 pi / pitch per level, always turning the same way: from somewhere in the
+        # first level's sector to somewhere in the last one's
+        sector = 2 * np.pi / pitch
+        assert np.all(np.diff(turn) > -1e-9)
+        assert (len(levels) - 2) * sector - 1e-9 <= turn[-1] - turn[0] <= len(levels) * sector + 1e-9
+    ev = p.evaluate_many(spirals + cl.circling_plans(p))
+    best = {}
+    for e, name in zip(ev, ["spiral"] * len(spirals) + ["circling"] * (len(ev) - len(spirals))):
+        if e.coverage_score <= 0.02:
+            best[name] = min(best.get(name, np.inf), e.energy)
+    assert best["spiral"] < best["circling"]  # the reason they are seeds: near-complete for less

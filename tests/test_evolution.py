@@ -10,6 +10,7 @@ from mocpp_app.planners.base import Termination
 from mocpp_app.planners.circling import circling_plans
 from mocpp_app.planners.moead import MoeadPlanner
 from mocpp_app.planners.nsga2 import Nsga2Planner
+from mocpp_app.planners.spirals import spiral_plans
 
 
 @pytest.fixture
@@ -57,12 +58,21 @@ def test_nsga2_counts_real_evaluations_one_batch_per_generation(counted):
 
 
 def test_seeded_population_starts_from_circling_plans(sphere_problem):
-    pool = {tuple(p) for p in circling_plans(sphere_problem)}
+    circling = {tuple(p) for p in circling_plans(sphere_problem)}
+    pool = circling | {tuple(p) for p in spiral_plans(sphere_problem)}
     seeded = Nsga2Planner().solve(
         sphere_problem, {"generations": 0, "pop_size": 40, "p_seeded": 1.0}, 0, Termination()
     )
-    assert {r.waypoint_ids for r in seeded.plans} <= pool
+    initial = {r.waypoint_ids for r in seeded.plans}
+    assert initial <= pool and initial - circling  # spirals are in the pool by default
     assert seeded.extra["seeded_initial"] == 40
+    only_circling = Nsga2Planner().solve(
+        sphere_problem,
+        {"generations": 0, "pop_size": 40, "p_seeded": 1.0, "seed_spirals": False},
+        0,
+        Termination(),
+    )
+    assert {r.waypoint_ids for r in only_circling.plans} <= circling
     unseeded = Nsga2Planner().solve(
         sphere_problem, {"generations": 0, "pop_size": 40, "seeded": False}, 0, Termination()
     )

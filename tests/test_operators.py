@@ -99,3 +99,49 @@ def test_front_archive_keeps_only_nondominated_unique_genomes():
     assert sorted(map(tuple, arch.front().tolist())) == [(0.4, 12.0), (0.5, 10.0)]
     arch.add([[1, 2], [7, 8]], [rec(0.5, 10), rec(0.1, 5)])
     assert arch.genomes == [(7, 8)]
+
+
+def test_grid_neighbours_are_exactly_the_kept_lattice_cells_one_step_away(sphere_problem):
+    g = sphere_problem.grid
+    nb = g.neighbours()
+    assert len(nb) == g.count
+    step = np.abs(g.cells[:, None, :] - g.cells[None, :, :]).max(axis=2)  # Chebyshev distance
+    for w in range(g.count):
+        assert sorted(nb[w].tolist()) == np.flatnonzero(step[w] == 1).tolist()
+
+
+def test_local_mutation_shifts_or_inserts_lattice_neighbours_and_keeps_plans_valid(sphere_problem):
+    g = sphere_problem.grid
+    nb = g.neighbours()
+    mutation = ops.Mutation(g.count, nb, "local")
+    rng = random.Random(7)
+    kinds = {"insert": 0, "delete": 0, "shift": 0, "local insert": 0}
+    for _ in range(3000):
+        plan = ops.random_plan(rng, g.count)
+        out = ops.repair(rng, mutation(rng, plan), g.count)
+        assert len(out) >= 2 and all(0 <= v < g.count for v in out)
+        raw = mutation(rng, plan)
+        if len(raw) == len(plan) - 1:
+            kinds["delete"] += 1
+        elif len(raw) == len(plan) + 1:
+            i = next((k for k in range(len(plan)) if raw[k] != plan[k]), len(plan))
+            assert raw[:i] + raw[i + 1 :] == plan
+            near = [plan[k] for k in (i - 1, i) if 0 <= k < len(plan)]
+            kinds["local insert" if any(raw[i] in nb[w] for w in near) else "insert"] += 1
+        else:
+            diff = [k for k in range(len(plan)) if raw[k] != plan[k]]
+            if diff:  # a shift (a delete from a 2-waypoint plan leaves it unchanged)
+                assert len(diff) == 1 and raw[diff[0]] in nb[plan[diff[0]]]
+                kinds["shift"] += 1
+    assert all(n > 500 for n in kinds.values()), kinds  # every move is drawn, each about 1/4
+
+
+def test_reference_mutation_is_the_published_insert_delete():
+    mutation = ops.Mutation(30)
+    a, b = random.Random(11), random.Random(11)
+    for _ in range(500):
+        plan = ops.random_plan(a, 30)
+        assert plan == ops.random_plan(b, 30)
+        assert mutation(a, plan) == ops.mutate(b, plan, 30)
+    with pytest.raises(ValueError, match="lattice neighbours"):
+        ops.Mutation(30, (), "local")

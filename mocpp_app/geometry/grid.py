@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,6 +45,16 @@ class CandidateGrid:
         ids = np.full(self.shape, -1, dtype=np.int64)
         ids[tuple(self.cells.T)] = np.arange(self.count)
         return ids
+
+    def neighbours(self) -> tuple[np.ndarray, ...]:
+        """For each waypoint, the IDs of the kept waypoints among its 26 lattice neighbours (what the
+        planners' local moves step to)."""
+        offsets = np.array([o for o in itertools.product((-1, 0, 1), repeat=3) if any(o)])
+        cells = self.cells[:, None, :] + offsets[None]  # (N, 26, 3)
+        inside = np.all((cells >= 0) & (cells < np.array(self.shape)), axis=2)
+        ids = np.full(inside.shape, -1, dtype=np.int64)
+        ids[inside] = self.index_of_cells()[tuple(cells[inside].T)]
+        return tuple(row[row >= 0] for row in ids)
 
 
 def build_grid(structure: Structure, settings: ModelSettings, distance: MeshDistance) -> CandidateGrid:

@@ -127,11 +127,19 @@ def _loop_ids(loop: list[tuple[int, int]], ids2d: np.ndarray) -> list[int]:
 
 
 _POOL: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_LEVELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def level_plans(problem) -> list[list[int]]:
     """One closed loop of waypoint IDs per lattice level that has blocked cells, bottom to top
-    (several blobs in a level are visited one after the other)."""
+    (several blobs in a level are visited one after the other); memoised per problem."""
+    cached = _LEVELS.get(problem)
+    if cached is None:
+        cached = _LEVELS[problem] = _trace_levels(problem)
+    return [list(p) for p in cached]
+
+
+def _trace_levels(problem) -> list[list[int]]:
     blocked = blocked_cells(problem)
     ids = problem.grid.index_of_cells()
     levels = []

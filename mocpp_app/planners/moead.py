@@ -47,12 +47,14 @@ class PlanType(Type):
 
 
 class PlanVariator(Variator):
-    """Two parents, two children: messy one-point crossover (p_cx) then insert/delete mutation (p_mut)
+    """Two parents, two children: messy one-point crossover (p_cx) then the run's mutation (p_mut)
     per child, duplicates removed and repaired; an unchanged child keeps its parent's scores."""
 
-    def __init__(self, rng: random.Random, n_ids: int, p_crossover: float, p_mutation: float) -> None:
+    def __init__(
+        self, rng: random.Random, mutation: ops.Mutation, p_crossover: float, p_mutation: float
+    ) -> None:
         super().__init__(2)
-        self.rng, self.n_ids = rng, n_ids
+        self.rng, self.mutation, self.n_ids = rng, mutation, mutation.n_ids
         self.p_crossover, self.p_mutation = p_crossover, p_mutation
 
     def evolve(self, parents: list[Solution]) -> list[Solution]:
@@ -63,7 +65,7 @@ class PlanVariator(Variator):
             new = list(ops.messy_crossover(rng, new[0], new[1]))
         for k in range(2):
             if rng.random() < self.p_mutation:
-                new[k] = ops.mutate(rng, new[k], self.n_ids)
+                new[k] = self.mutation(rng, new[k])
             new[k] = ops.repair(rng, new[k], self.n_ids)
         children = []
         for parent, old, g in zip(parents, genomes, new):
@@ -248,7 +250,7 @@ class MoeadPlanner(Planner):
             eta=1,
             generator=InjectedPopulation(list(reversed(seeds))),
             variator=PlanVariator(
-                rng, start.n_ids, float(params["p_crossover"]), float(params["p_mutation"])
+                rng, start.mutation, float(params["p_crossover"]), float(params["p_mutation"])
             ),
         )
 

@@ -1,7 +1,7 @@
 """NSGA-II (DEAP) over variable-length lists of waypoint IDs, optionally seeded with circling sweeps.
 
 Per generation: dominance/crowding tournament (as deap.tools.selTournamentDCD, but drawing from the
-run's own Random), messy one-point crossover and insert/delete mutation from `operators`, one batched
+run's own Random), messy one-point crossover and mutation (`operators.Mutation`), one batched
 `evaluate_many` for the changed offspring only (unchanged clones keep their fitness, so a run costs
 about 3000 real evaluations, not 16000), and NSGA-II survival over parents + offspring.
 """
@@ -26,10 +26,18 @@ if not hasattr(creator, "MocppPlan"):
 
 COMMON_PARAMS = (
     Param("pop_size", 40, "population size (NSGA-II: a multiple of 4)", 4, 1000),
-    Param("p_mutation", 0.1, "probability an individual is mutated (insert or delete)", 0.0, 1.0),
+    Param("p_mutation", 0.1, "probability an individual is mutated", 0.0, 1.0),
+    Param(
+        "mutation",
+        "local",
+        "local: also shift a waypoint to a lattice neighbour or insert one next to a waypoint; "
+        "reference: only insert a random ID or delete (published)",
+        choices=ops.MUTATIONS,
+    ),
     Param("p_crossover", 0.1, "probability a pair is recombined (messy one-point)", 0.0, 1.0),
-    Param("seeded", True, "seed the initial population from the circling sweeps"),
-    Param("p_seeded", 0.35, "probability an initial individual is a circling plan", 0.0, 1.0),
+    Param("seeded", True, "seed the initial population from the sweeps"),
+    Param("p_seeded", 0.35, "probability an initial individual is a sweep plan", 0.0, 1.0),
+    Param("seed_spirals", True, "add the spiral sweeps to the circling ones in the seed pool"),
     Param("energy_cap", True, "plans costing more than the densest circling plan get coverage 1.0"),
 )
 
@@ -169,7 +177,7 @@ class Nsga2Planner(Planner):
                     offspring[i][:], offspring[i + 1][:] = a, b
             for ind in offspring:
                 if rng.random() < params["p_mutation"]:
-                    ind[:] = ops.mutate(rng, ind, start.n_ids)
+                    ind[:] = start.mutation(rng, ind)
             changed = []
             for ind, parent in zip(offspring, parents):
                 ind[:] = ops.repair(rng, ind, start.n_ids)

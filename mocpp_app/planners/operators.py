@@ -36,14 +36,60 @@ def messy_crossover(rng: random.Random, a: Sequence[int], b: Sequence[int]) -> t
     return list(a[:i]) + list(b[j:]), list(b[:j]) + list(a[i:])
 
 
-def mutate(rng: random.Random, plan: Sequence[int], n_ids: int) -> list[int]:
-    """50/50: insert a random ID at a random position, or delete a random waypoint (only if len > 2)."""
+def mutate(rng: random.Random, plan: Sequence[int], n_ids: int, insert: bool | None = None) -> list[int]:
+    """The published mutation, 50/50 (unless `insert` says which): insert a random ID at a random
+    position, or delete a random waypoint (only if len > 2)."""
     out = list(plan)
-    if rng.random() < 0.5:
+    if (rng.random() < 0.5) if insert is None else insert:
         out.insert(rng.randint(0, len(out)), rng.randrange(n_ids))
     elif len(out) > MIN_LENGTH:
         del out[rng.randrange(len(out))]
     return out
+
+
+MUTATIONS = ("local", "reference")
+
+
+@dataclass(frozen=True, eq=False)
+class Mutation:
+    """The per-individual mutation of a run.
+
+    `reference` is the published one (`mutate`). `local` adds two moves that keep a plan's shape, each
+    as likely as the random insert and the delete: shift a waypoint to one of its lattice neighbours,
+    or insert a neighbour of an adjacent waypoint. A random ID lands anywhere in the grid, so a random
+    insert into a good plan is nearly always a long detour; local moves tighten a plan step by step.
+    """
+
+    n_ids: int
+    neighbours: tuple[np.ndarray, ...] = ()  # per ID, its lattice neighbours (CandidateGrid.neighbours)
+    kind: str = "reference"
+
+    def __post_init__(self) -> None:
+        if self.kind not in MUTATIONS:
+            raise ValueError(f"mutation must be one of {MUTATIONS}, got {self.kind!r}")
+        if self.kind == "local" and len(self.neighbours) != self.n_ids:
+            raise ValueError("local mutation needs the lattice neighbours of every ID")
+
+    def __call__(self, rng: random.Random, plan: Sequence[int]) -> list[int]:
+        if self.kind == "reference":
+            return mutate(rng, plan, self.n_ids)
+        move = rng.random()
+        if move < 0.5:  # random insert or delete
+            return mutate(rng, plan, self.n_ids, insert=move < 0.25)
+        out = list(plan)
+        if move < 0.75:  # shift
+            i = rng.randrange(len(out))
+            out[i] = self._step(rng, out[i])
+        else:  # insert next to the waypoint before or after the gap
+            i = rng.randint(0, len(out))
+            before = i > 0 and (i == len(out) or rng.random() < 0.5)
+            out.insert(i, self._step(rng, out[i - 1] if before else out[i]))
+        return out
+
+    def _step(self, rng: random.Random, wid: int) -> int:
+        """A random lattice neighbour of waypoint `wid` (a random ID if it has none)."""
+        near = self.neighbours[wid]
+        return int(near[rng.randrange(len(near))]) if len(near) else rng.randrange(self.n_ids)
 
 
 def dedupe(plan: Sequence[int]) -> list[int]:
@@ -103,20 +149,26 @@ class EvolutionStart:
     reference_point: tuple[float, float]  # hypervolume reference of the structure
     energy_cap: float | None  # energy of the densest circling plan, when capping is on
     genomes: list[list[int]]  # the initial population
-    n_seeded: int  # how many of them are circling plans
+    n_seeded: int  # how many of them are seed-pool plans
+    mutation: Mutation  # the run's mutation operator
 
 
 def evolution_start(problem, params: dict, rng: random.Random, n: int) -> EvolutionStart:
-    """The initial genomes (seeded from the circling sweeps with p_seeded when `seeded`), the energy
-    cap and the reference point, from the parameters both planners declare."""
+    """The initial genomes (seeded with p_seeded when `seeded`, from the circling sweeps and, with
+    `seed_spirals`, the spiral sweeps), the energy cap, the reference point and the mutation, from
+    the parameters both planners declare."""
     from mocpp_app.analysis.hypervolume import reference_point
     from mocpp_app.planners.circling import circling_plans, plan_energies
+    from mocpp_app.planners.spirals import spiral_plans
 
-    pool = circling_plans(problem)
-    cap = float(plan_energies(problem, pool[:1])[0]) if params["energy_cap"] and pool else None
+    circling = circling_plans(problem)
+    cap = float(plan_energies(problem, circling[:1])[0]) if params["energy_cap"] and circling else None
     p_seed = float(params["p_seeded"]) if params["seeded"] else 0.0
+    pool = circling + spiral_plans(problem) if params["seed_spirals"] and p_seed > 0 else circling
     genomes, n_seeded = initial_genomes(rng, n, problem.grid.count, pool, p_seed)
-    return EvolutionStart(problem.grid.count, reference_point(problem), cap, genomes, n_seeded)
+    kind = str(params["mutation"])
+    mutation = Mutation(problem.grid.count, problem.grid.neighbours() if kind == "local" else (), kind)
+    return EvolutionStart(problem.grid.count, reference_point(problem), cap, genomes, n_seeded, mutation)
 
 
 @dataclass

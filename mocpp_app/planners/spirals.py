@@ -1,0 +1,48 @@
+"""Spiral sweeps: the circling level loops joined into a descending helix (extra seeds, not a baseline).
+
+A circling plan flies whole loops and steps down between them, so its coverage comes in bands; a
+spiral descends one lattice level per 1/pitch of a turn, taking from each level's loop only the
+waypoints in that level's sector (angles about the structure's centre). On the sphere the pitch-3
+spiral from the top level scores (0.0198, 34.5) against circling dz=3's (0.027, 36.6), and the
+pitch-2 one (0.0018, 47.0) where circling needs 62.7 for full coverage, so seeding with them puts
+plans where the front is hardest to reach: near-complete coverage.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mocpp_app.planners.circling import level_plans
+
+PITCHES = (2, 3, 4, 5, 6)  # levels descended per turn
+PHASES = 4  # start angles per pitch, evenly spaced
+
+
+def spiral_plans(problem, pitches: tuple[int, ...] = PITCHES, phases: int = PHASES) -> list[list[int]]:
+    """Descending spirals through the level loops, top level first: one per (pitch, start angle)."""
+    levels = [_open(loop) for loop in reversed(level_plans(problem))]
+    if not levels:
+        return []
+    points = problem.grid.points
+    centre = np.asarray(problem.structure.centre, dtype=float)
+    angles = [np.arctan2(points[loop, 1] - centre[1], points[loop, 0] - centre[0]) for loop in levels]
+    plans = []
+    for pitch in pitches:
+        sector = 2 * np.pi / pitch
+        for start in np.arange(phases) * (2 * np.pi / phases):
+            plan: list[int] = []
+            for n, (loop, ang) in enumerate(zip(levels, angles)):
+                rel = np.mod(ang - (start + n * sector), 2 * np.pi)
+                take = np.flatnonzero(rel < sector)
+                for v in loop[take[np.argsort(rel[take], kind="stable")]]:
+                    if not plan or v != plan[-1]:
+                        plan.append(int(v))
+            if len(plan) >= 2:
+                plans.append(plan)
+    return plans
+
+
+def _open(loop: list[int]) -> np.ndarray:
+    """A closed loop's IDs without the closing repeat of its first waypoint."""
+    ids = np.asarray(loop, dtype=np.int64)
+    return ids[:-1] if len(ids) > 2 and ids[0] == ids[-1] else ids
