@@ -17,12 +17,19 @@ def test_cpu_share_splits_busy_idle_and_steal():
     assert now is None or (len(now) == 8 and all(x >= 0 for x in now))
 
 
-def test_bench_plan_prints_its_figures(capsys):
-    rc = main(
-        ["bench", "plan", "--structure", "sphere", "--generations", "2", "--resolution", "64", "--quiet"]
-    )
+@pytest.mark.parametrize(
+    "extra, operators",
+    [
+        ([], "mutation reference seed_spirals False"),
+        (["--mutation", "local", "--seed-spirals"], "mutation local seed_spirals True"),
+    ],
+)
+def test_bench_plan_prints_its_figures(extra, operators, capsys):
+    args = ["bench", "plan", "--structure", "sphere", "--generations", "2", "--resolution", "64"]
+    rc = main([*args, "--quiet", *extra])
     assert rc == 0
     lines = dict(line.split(" ", 1) for line in capsys.readouterr().out.strip().splitlines())
+    assert lines["planner"].endswith(operators)
     assert float(lines["wall_s"]) > 0 and lines["host_cpu"].startswith(("busy", "unknown"))
     assert int(lines["real_evaluations"]) >= 40  # the first population is evaluated in full
     frames = int(lines["frames_rendered"].split()[0])

@@ -104,15 +104,15 @@ def test_circling_planner_scores_equal_evaluate(sphere_problem):
 
 
 def test_spirals_descend_through_every_level_one_sector_each(sphere_problem):
-    from mocpp_app.planners.spirals import PHASES, PITCHES, spiral_plans
+    from mocpp_app.planners import spirals as sp
 
     p = sphere_problem
     levels = cl.level_plans(p)
-    spirals = spiral_plans(p)
-    assert len(spirals) == len(PITCHES) * PHASES
+    every = sp._spirals(p, sp.PITCHES, sp.PHASES)
+    assert len(every) == len(sp.PITCHES) * sp.PHASES
     level_of = {v: k for k, loop in enumerate(levels) for v in loop}
     centre = p.structure.centre
-    for plan, pitch in zip(spirals, np.repeat(PITCHES, PHASES)):
+    for plan, pitch in zip(every, np.repeat(sp.PITCHES, sp.PHASES)):
         assert all(a != b for a, b in zip(plan, plan[1:]))
         k = [level_of[v] for v in plan]  # only circling-loop waypoints, top level down
         assert k == sorted(k, reverse=True) and k[0] == len(levels) - 1
@@ -125,9 +125,13 @@ def test_spirals_descend_through_every_level_one_sector_each(sphere_problem):
         sector = 2 * np.pi / pitch
         assert np.all(np.diff(turn) > -1e-9)
         assert (len(levels) - 2) * sector - 1e-9 <= turn[-1] - turn[0] <= len(levels) * sector + 1e-9
-    ev = p.evaluate_many(spirals + cl.circling_plans(p))
-    best = {}
-    for e, name in zip(ev, ["spiral"] * len(spirals) + ["circling"] * (len(ev) - len(spirals))):
-        if e.coverage_score <= 0.02:
-            best[name] = min(best.get(name, np.inf), e.energy)
-    assert best["spiral"] < best["circling"]  # the reason they are seeds: near-complete for less
+    kept = sp.spiral_plans(p)
+    ev = p.evaluate_many(every)
+    assert kept == [plan for plan, e in zip(every, ev) if e.collisions == 0]  # colliding ones dropped
+    assert 0 < len(kept) < len(every)
+    circling = p.evaluate_many(cl.circling_plans(p))
+
+    def best(evs):  # cheapest plan with near-complete coverage
+        return min(e.energy for e in evs if e.coverage_score <= 0.02)
+
+    assert best(p.evaluate_many(kept)) < best(circling)  # why they are seeds

@@ -63,16 +63,16 @@ def test_seeded_population_starts_from_circling_plans(sphere_problem):
     seeded = Nsga2Planner().solve(
         sphere_problem, {"generations": 0, "pop_size": 40, "p_seeded": 1.0}, 0, Termination()
     )
-    initial = {r.waypoint_ids for r in seeded.plans}
-    assert initial <= pool and initial - circling  # spirals are in the pool by default
+    assert {r.waypoint_ids for r in seeded.plans} <= circling  # the published pool by default
     assert seeded.extra["seeded_initial"] == 40
-    only_circling = Nsga2Planner().solve(
+    with_spirals = Nsga2Planner().solve(
         sphere_problem,
-        {"generations": 0, "pop_size": 40, "p_seeded": 1.0, "seed_spirals": False},
+        {"generations": 0, "pop_size": 40, "p_seeded": 1.0, "seed_spirals": True},
         0,
         Termination(),
     )
-    assert {r.waypoint_ids for r in only_circling.plans} <= circling
+    initial = {r.waypoint_ids for r in with_spirals.plans}
+    assert initial <= pool and initial - circling
     unseeded = Nsga2Planner().solve(
         sphere_problem, {"generations": 0, "pop_size": 40, "seeded": False}, 0, Termination()
     )

@@ -97,10 +97,14 @@ def test_every_declared_param_of_every_planner_is_an_option():
         ["--structure", "sphere", "--planner", "nsga2", "--pop-size", "10"],  # not a multiple of 4
         ["--structure", "sphere", "--planner", "nsga2", "--generations", "-3"],
         ["--structure", "sphere", "--planner", "nsga2", "--p-mutation", "2"],
+        ["--structure", "sphere", "--planner", "moead", "--mutation", "big"],  # not a declared choice
     ],
 )
 def test_bad_input_is_a_one_line_error_and_exit_2(extra, tmp_path, capsys):
-    rc = main(["plan", *extra, "--out", str(tmp_path / "x.json"), *SMALL])
+    try:
+        rc = main(["plan", *extra, "--out", str(tmp_path / "x.json"), *SMALL])
+    except SystemExit as stop:  # argparse's own checks (choices) exit from parsing
+        rc = stop.code
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and err[0].startswith("mocpp: error:")
 

@@ -1,4 +1,5 @@
-"""`mocpp bench plan`: one full paper-parameter seeded NSGA-II run, with its cost and quality figures.
+"""`mocpp bench plan`: one full paper-parameter seeded NSGA-II run, with its cost and quality figures
+(published operators unless --mutation local / --seed-spirals ask for the additions).
 
 Prints wall time, real evaluations, distinct edges computed, edge-cache hit rate, edges per second,
 the final hypervolume and the circling front's hypervolume at the same reference point (and their
@@ -13,6 +14,7 @@ import time
 import numpy as np
 
 from mocpp_app.commands.common import add_settings_options, add_structure_option, problem_from_args
+from mocpp_app.planners.operators import MUTATIONS
 
 
 def register(bsub) -> None:
@@ -23,6 +25,10 @@ def register(bsub) -> None:
     p.add_argument("--evaluations", type=int, default=3000, help="real evaluations (moead; default 3000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-seeded", dest="seeded", action="store_false", help="unseeded run")
+    p.add_argument(
+        "--mutation", default="reference", choices=MUTATIONS, help="mutation moves (default reference)"
+    )
+    p.add_argument("--seed-spirals", action="store_true", help="add the spiral sweeps to the seed pool")
     p.add_argument("--out", help="also write the run file here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_settings_options(p)
@@ -41,11 +47,12 @@ def run(args) -> int:
         t0 = time.perf_counter()
         ref = reference_point(problem)
         t_ref = time.perf_counter() - t0
+        params = {"seeded": args.seeded, "mutation": args.mutation, "seed_spirals": args.seed_spirals}
         if args.planner == "nsga2":
-            params = {"generations": args.generations, "seeded": args.seeded}
+            params["generations"] = args.generations
             term = Termination(max_generations=args.generations)
         else:
-            params = {"evaluations": args.evaluations, "seeded": args.seeded}
+            params["evaluations"] = args.evaluations
             term = Termination(max_evaluations=args.evaluations)
         t1, cpu0 = time.perf_counter(), cpu_times()
         with PlanProgressBar(f"bench {args.planner} {problem.structure.name}", args.quiet) as bar:
@@ -71,7 +78,8 @@ def run(args) -> int:
         f"model resolution {problem.settings.resolution} engine {problem.visibility.engine_name}",
         f"workers {problem.visibility.workers}",
         f"planner {args.planner} seeded {args.seeded} seed {args.seed}"
-        f" generations {result.extra.get('generations', '-')}",
+        f" generations {result.extra.get('generations', '-')}"
+        f" mutation {args.mutation} seed_spirals {args.seed_spirals}",
         f"wall_s {wall:.1f}",
         cpu_share_line(cpu0, cpu1) + " (steal: time the hypervisor gave to others)",
         f"reference_point_s {t_ref:.2f}",

@@ -91,6 +91,9 @@ def add_planner_params(parser: argparse.ArgumentParser, planners: dict[str, type
         help_ = f"{p.help}{rng}; default {p.default} ({', '.join(users)})"
         if p.kind is bool:
             group.add_argument(flag, dest=f"param_{name}", action=argparse.BooleanOptionalAction, help=help_)
+        elif p.choices is not None:
+            choices = [str(c) for c in p.choices]
+            group.add_argument(flag, dest=f"param_{name}", choices=choices, help=help_)
         else:
             group.add_argument(flag, dest=f"param_{name}", metavar="X", help=help_)
 

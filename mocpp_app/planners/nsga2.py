@@ -29,15 +29,15 @@ COMMON_PARAMS = (
     Param("p_mutation", 0.1, "probability an individual is mutated", 0.0, 1.0),
     Param(
         "mutation",
-        "local",
-        "local: also shift a waypoint to a lattice neighbour or insert one next to a waypoint; "
-        "reference: only insert a random ID or delete (published)",
+        "reference",
+        "reference: insert a random ID or delete a waypoint (published); local: also shift a "
+        "waypoint to a lattice neighbour or insert one next to a waypoint",
         choices=ops.MUTATIONS,
     ),
     Param("p_crossover", 0.1, "probability a pair is recombined (messy one-point)", 0.0, 1.0),
     Param("seeded", True, "seed the initial population from the sweeps"),
     Param("p_seeded", 0.35, "probability an initial individual is a sweep plan", 0.0, 1.0),
-    Param("seed_spirals", True, "add the spiral sweeps to the circling ones in the seed pool"),
+    Param("seed_spirals", False, "add the spiral sweeps to the circling ones in the seed pool"),
     Param("energy_cap", True, "plans costing more than the densest circling plan get coverage 1.0"),
 )
 

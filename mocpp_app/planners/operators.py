@@ -47,7 +47,7 @@ def mutate(rng: random.Random, plan: Sequence[int], n_ids: int, insert: bool | N
     return out
 
 
-MUTATIONS = ("local", "reference")
+MUTATIONS = ("reference", "local")
 
 
 @dataclass(frozen=True, eq=False)

@@ -19,7 +19,18 @@ PHASES = 4  # start angles per pitch, evenly spaced
 
 
 def spiral_plans(problem, pitches: tuple[int, ...] = PITCHES, phases: int = PHASES) -> list[list[int]]:
-    """Descending spirals through the level loops, top level first: one per (pitch, start angle)."""
+    """Descending spirals through the level loops, top level first, one per (pitch, start angle);
+    those with an edge inside the safety buffer are dropped (a seed that collides is only a penalty:
+    on a level with several parts, a sector may jump from one part to another through the structure)."""
+    return [plan for plan in _spirals(problem, pitches, phases) if _clear(problem, plan)]
+
+
+def _clear(problem, plan: list[int]) -> bool:
+    pts = problem.grid.points[plan]
+    return bool(problem.distance.segments_clear(pts[:-1], pts[1:], problem.settings.safety_buffer).all())
+
+
+def _spirals(problem, pitches: tuple[int, ...], phases: int) -> list[list[int]]:
     levels = [_open(loop) for loop in reversed(level_plans(problem))]
     if not levels:
         return []
