@@ -173,16 +173,22 @@ def circling_plans(problem) -> list[list[int]]:
     return [list(p) for p in plans]
 
 
+def colliding_edges(problem, plan: list[int]) -> int:
+    """How many of a plan's edges pass within the safety buffer (geometry alone, no coverage)."""
+    pts, _ = problem.positions(plan)
+    if len(pts) < 2:
+        return 0
+    clear = problem.distance.segments_clear(pts[:-1], pts[1:], problem.settings.safety_buffer)
+    return int((~clear).sum())
+
+
 def plan_energies(problem, plans: list[list[int]]) -> np.ndarray:
     """Energy (with collision penalties) of plans from geometry alone: no coverage is computed."""
     out = []
     for plan in plans:
         pts, _ = problem.positions(plan)
         energy = path_energy(pts, problem.settings.w_trans, problem.settings.w_rot)
-        if len(pts) > 1:
-            clear = problem.distance.segments_clear(pts[:-1], pts[1:], problem.settings.safety_buffer)
-            energy += float((~clear).sum()) * problem.collision_penalty
-        out.append(energy)
+        out.append(energy + colliding_edges(problem, plan) * problem.collision_penalty)
     return np.array(out, dtype=float)
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mocpp_app.planners.circling import level_plans
+from mocpp_app.planners.circling import colliding_edges, level_plans
 
 PITCHES = (2, 3, 4, 5, 6)  # levels descended per turn
 PHASES = 4  # start angles per pitch, evenly spaced
@@ -22,12 +22,7 @@ def spiral_plans(problem, pitches: tuple[int, ...] = PITCHES, phases: int = PHAS
     """Descending spirals through the level loops, top level first, one per (pitch, start angle);
     those with an edge inside the safety buffer are dropped (a seed that collides is only a penalty:
     on a level with several parts, a sector may jump from one part to another through the structure)."""
-    return [plan for plan in _spirals(problem, pitches, phases) if _clear(problem, plan)]
-
-
-def _clear(problem, plan: list[int]) -> bool:
-    pts = problem.grid.points[plan]
-    return bool(problem.distance.segments_clear(pts[:-1], pts[1:], problem.settings.safety_buffer).all())
+    return [plan for plan in _spirals(problem, pitches, phases) if colliding_edges(problem, plan) == 0]
 
 
 def _spirals(problem, pitches: tuple[int, ...], phases: int) -> list[list[int]]:
