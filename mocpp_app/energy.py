@@ -6,17 +6,17 @@ import numpy as np
 
 
 def edge_lengths(points: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(np.diff(np.asarray(points, dtype=np.float64), axis=0), axis=1)
+    """Lengths of the edges of a path (m, 3), or of a batch of paths (..., m, 3)."""
+    return np.linalg.norm(np.diff(np.asarray(points, dtype=np.float64), axis=-2), axis=-1)
 
 
 def turn_cosines(points: np.ndarray) -> np.ndarray:
-    """cos of the angle between consecutive edges (1 where an edge has zero length)."""
-    d = np.diff(np.asarray(points, dtype=np.float64), axis=0)
-    if len(d) < 2:
-        return np.zeros(0)
-    n = np.linalg.norm(d, axis=1)
-    dots = np.einsum("ij,ij->i", d[:-1], d[1:])
-    denom = n[:-1] * n[1:]
+    """cos of the angle between consecutive edges (1 where an edge has zero length); like
+    edge_lengths, for one path or a batch."""
+    d = np.diff(np.asarray(points, dtype=np.float64), axis=-2)
+    n = np.linalg.norm(d, axis=-1)
+    dots = np.einsum("...ij,...ij->...i", d[..., :-1, :], d[..., 1:, :])
+    denom = n[..., :-1] * n[..., 1:]
     return np.where(denom > 0, dots / np.where(denom > 0, denom, 1.0), 1.0).clip(-1.0, 1.0)
 
 
@@ -24,4 +24,10 @@ def path_energy(points: np.ndarray, w_trans: float, w_rot: float) -> float:
     """Translation plus rotation energy; the first edge has no turn term. No collision penalty."""
     if len(points) < 2:
         return 0.0
-    return float(w_trans * edge_lengths(points).sum() + w_rot * (1.0 - turn_cosines(points)).sum())
+    return float(path_energies(points, w_trans, w_rot))
+
+
+def path_energies(points: np.ndarray, w_trans: float, w_rot: float) -> np.ndarray:
+    """path_energy of each path in a batch (..., m, 3) of equally long paths, m >= 1."""
+    lengths = edge_lengths(points).sum(axis=-1)
+    return w_trans * lengths + w_rot * (1.0 - turn_cosines(points)).sum(axis=-1)

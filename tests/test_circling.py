@@ -115,16 +115,17 @@ def test_spirals_descend_through_every_level_one_sector_each(sphere_problem):
     for plan, pitch in zip(every, np.repeat(sp.PITCHES, sp.PHASES)):
         assert all(a != b for a, b in zip(plan, plan[1:]))
         k = [level_of[v] for v in plan]  # only circling-loop waypoints, top level down
-        assert k == sorted(k, reverse=True) and k[0] == len(levels) - 1
-        # a narrow sector of a small loop may hold no waypoint: at most 2 levels skipped
+        assert k == sorted(k, reverse=True)
+        # a narrow sector of a small loop (the top one, say) may hold no waypoint: at most 2 skipped
         assert len(set(k)) >= len(levels) - 2
         xy = p.grid.points[plan][:, :2] - centre[:2]
         turn = np.unwrap(np.arctan2(xy[:, 1], xy[:, 0]))
         # one sector of 2 pi / pitch per level, always turning the same way: from somewhere in the
-        # first level's sector to somewhere in the last one's
+        # first visited level's sector to somewhere in the last one's
         sector = 2 * np.pi / pitch
+        sectors = k[0] - k[-1]  # how many sectors lie between them
         assert np.all(np.diff(turn) > -1e-9)
-        assert (len(levels) - 2) * sector - 1e-9 <= turn[-1] - turn[0] <= len(levels) * sector + 1e-9
+        assert (sectors - 1) * sector - 1e-9 <= turn[-1] - turn[0] <= (sectors + 1) * sector + 1e-9
     kept = sp.spiral_plans(p)
     ev = p.evaluate_many(every)
     assert kept == [plan for plan, e in zip(every, ev) if e.collisions == 0]  # colliding ones dropped

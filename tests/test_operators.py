@@ -145,3 +145,76 @@ def test_reference_mutation_is_the_published_insert_delete():
         assert mutation(a, plan) == ops.mutate(b, plan, 30)
     with pytest.raises(ValueError, match="lattice neighbours"):
         ops.Mutation(30, (), "local")
+
+
+def _cell_id(grid, cell) -> int:
+    cell = np.asarray(cell)
+    if np.any(cell < 0) or np.any(cell >= np.array(grid.shape)):
+        return -1
+    return int(grid.index_of_cells()[tuple(cell)])
+
+
+def test_greedy_shift_straightens_a_corner(sphere_problem):
+    g = sphere_problem.grid
+    shift = ops.GreedyShift.of(sphere_problem, g.neighbours())
+    top = g.cells[g.cells[:, 2] == g.cells[:, 2].max()]
+    for a in top:  # a kept run a, a+x, a+2x on the top level with a kept cell a+x+y beside it
+        ids = [_cell_id(g, a + d) for d in ((0, 0, 0), (1, 0, 0), (2, 0, 0), (1, 1, 0))]
+        if min(ids) >= 0:
+            break
+    else:
+        pytest.fail("no straight run of three cells on the top level")
+    start, middle, end, bent = ids
+    assert shift([start, bent, end], 1) == middle
+    assert shift([start, middle, end], 1) == middle  # already straight: stays
+
+
+def test_greedy_shift_never_makes_the_path_dearer_and_moves_one_step(sphere_problem):
+    from mocpp_app.energy import path_energy
+
+    g, s = sphere_problem.grid, sphere_problem.settings
+    nb = g.neighbours()
+    shift = ops.GreedyShift.of(sphere_problem, nb)
+    rng = random.Random(3)
+    moved = 0
+    for _ in range(300):
+        plan = ops.random_plan(rng, g.count)
+        i = rng.randrange(len(plan))
+        out = list(plan)
+        out[i] = shift(plan, i)
+        assert out[i] == plan[i] or out[i] in nb[plan[i]]
+        if out[i] == plan[i]:
+            continue
+        moved += 1
+        energy = [path_energy(g.points[p], s.w_trans, s.w_rot) for p in (out, plan)]
+        assert energy[0] < energy[1]
+        assert all(out[k] != out[k + 1] for k in range(len(out) - 1))
+        near = [out[k] for k in (i - 1, i + 1) if 0 <= k < len(out)]
+        a = np.repeat(g.points[out[i]][None], len(near), axis=0)
+        assert sphere_problem.distance.segments_clear(a, g.points[near], s.safety_buffer).all()
+    assert moved > 60  # enough moves for the checks above to mean something (117 of 300 here)
+
+
+def test_smooth_mutation_draws_all_five_moves(sphere_problem):
+    g = sphere_problem.grid
+    mutation = ops.Mutation.of(sphere_problem, "smooth")
+    assert mutation.kind == "smooth" and mutation.greedy is not None
+    rng = random.Random(5)
+    shapes = {"longer": 0, "shorter": 0, "greedy": 0, "other shift": 0}
+    for _ in range(2000):
+        plan = ops.random_plan(rng, g.count)
+        out = mutation(rng, plan)
+        assert all(0 <= v < g.count for v in out)
+        if len(out) != len(plan):
+            shapes["longer" if len(out) > len(plan) else "shorter"] += 1
+            continue
+        diff = [k for k in range(len(plan)) if out[k] != plan[k]]
+        if diff:
+            (i,) = diff
+            greedy = mutation.greedy(plan, i)
+            shapes["greedy" if out[i] == greedy else "other shift"] += 1
+    # random + neighbour inserts are 2/5, deletes 1/5, random shifts and greedy ones 1/5 each
+    assert shapes["longer"] > 600 and shapes["shorter"] > 250
+    assert shapes["greedy"] > 300 and shapes["other shift"] > 250, shapes
+    with pytest.raises(ValueError, match="GreedyShift"):
+        ops.Mutation(g.count, g.neighbours(), "smooth")

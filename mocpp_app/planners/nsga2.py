@@ -31,7 +31,8 @@ COMMON_PARAMS = (
         "mutation",
         "reference",
         "reference: insert a random ID or delete a waypoint (published); local: also shift a "
-        "waypoint to a lattice neighbour or insert one next to a waypoint",
+        "waypoint to a lattice neighbour or insert one next to a waypoint; smooth: also move a "
+        "waypoint to the neighbour that straightens the path most",
         choices=ops.MUTATIONS,
     ),
     Param("p_crossover", 0.1, "probability a pair is recombined (messy one-point)", 0.0, 1.0),

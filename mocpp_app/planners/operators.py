@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import random
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import moocore
 import numpy as np
 
+from mocpp_app.energy import path_energies
 from mocpp_app.planners.base import PlanRecord, Progress, Termination
 
 MIN_LENGTH = 2
@@ -47,7 +48,48 @@ def mutate(rng: random.Random, plan: Sequence[int], n_ids: int, insert: bool | N
     return out
 
 
-MUTATIONS = ("reference", "local")
+MUTATIONS = ("reference", "local", "smooth")
+
+
+@dataclass(frozen=True, eq=False)
+class GreedyShift:
+    """Moves one waypoint to whichever of itself and its lattice neighbours makes the path around it
+    (two edges either side) cheapest, its new edges clear of the safety buffer. Evolved plans zig-zag
+    between lattice levels; each of these steps straightens one corner, and selection keeps it only
+    if the coverage holds."""
+
+    points: np.ndarray  # (N, 3) waypoint positions
+    neighbours: tuple[np.ndarray, ...]
+    w_trans: float
+    w_rot: float
+    clear: Callable[[np.ndarray, np.ndarray], np.ndarray]  # segments a-b clear of the buffer?
+
+    @classmethod
+    def of(cls, problem, neighbours: tuple[np.ndarray, ...]) -> GreedyShift:
+        s = problem.settings
+
+        def clear(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            return problem.distance.segments_clear(a, b, s.safety_buffer)
+
+        return cls(problem.grid.points, neighbours, s.w_trans, s.w_rot, clear)
+
+    def __call__(self, plan: Sequence[int], i: int) -> int:
+        """The best ID for waypoint i of `plan` (its own ID when nothing is cheaper)."""
+        wid = int(plan[i])
+        adjacent = [int(plan[k]) for k in (i - 1, i + 1) if 0 <= k < len(plan)]
+        cand = np.r_[wid, self.neighbours[wid]].astype(np.int64)
+        cand = cand[(cand == wid) | ~np.isin(cand, adjacent)]  # no zero-length edge
+        lo, hi = max(0, i - 2), min(len(plan), i + 3)
+        paths = np.repeat(np.asarray(plan[lo:hi], dtype=np.int64)[None], len(cand), axis=0)
+        paths[:, i - lo] = cand
+        energy = path_energies(self.points[paths], self.w_trans, self.w_rot)
+        own = energy[0]
+        if adjacent:
+            ends = self.points[np.tile(adjacent, len(cand))]
+            ok = self.clear(np.repeat(self.points[cand], len(adjacent), axis=0), ends)
+            energy[~ok.reshape(len(cand), len(adjacent)).all(axis=1)] = np.inf
+        energy[0] = own  # staying put is always allowed
+        return int(cand[int(np.argmin(energy))])
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,32 +100,53 @@ class Mutation:
     as likely as the random insert and the delete: shift a waypoint to one of its lattice neighbours,
     or insert a neighbour of an adjacent waypoint. A random ID lands anywhere in the grid, so a random
     insert into a good plan is nearly always a long detour; local moves tighten a plan step by step.
+    `smooth` adds a fifth, equally likely move to those four: the energy-greedy shift (GreedyShift) of
+    a waypoint, drawn among those where it changes something.
     """
 
     n_ids: int
     neighbours: tuple[np.ndarray, ...] = ()  # per ID, its lattice neighbours (CandidateGrid.neighbours)
     kind: str = "reference"
+    greedy: GreedyShift | None = None  # the `smooth` kind's straightening move
 
     def __post_init__(self) -> None:
         if self.kind not in MUTATIONS:
             raise ValueError(f"mutation must be one of {MUTATIONS}, got {self.kind!r}")
-        if self.kind == "local" and len(self.neighbours) != self.n_ids:
-            raise ValueError("local mutation needs the lattice neighbours of every ID")
+        if self.kind != "reference" and len(self.neighbours) != self.n_ids:
+            raise ValueError(f"{self.kind} mutation needs the lattice neighbours of every ID")
+        if self.kind == "smooth" and self.greedy is None:
+            raise ValueError("smooth mutation needs a GreedyShift")
+
+    @classmethod
+    def of(cls, problem, kind: str) -> Mutation:
+        """The mutation `kind` on a problem's grid."""
+        if kind == "reference":
+            return cls(problem.grid.count)
+        neighbours = problem.grid.neighbours()
+        greedy = GreedyShift.of(problem, neighbours) if kind == "smooth" else None
+        return cls(problem.grid.count, neighbours, kind, greedy)
 
     def __call__(self, rng: random.Random, plan: Sequence[int]) -> list[int]:
         if self.kind == "reference":
             return mutate(rng, plan, self.n_ids)
-        move = rng.random()
-        if move < 0.5:  # random insert or delete
-            return mutate(rng, plan, self.n_ids, insert=move < 0.25)
+        move = rng.random() * (5 if self.kind == "smooth" else 4)  # which move, each equally likely
+        if move < 2:  # random insert or delete
+            return mutate(rng, plan, self.n_ids, insert=move < 1)
         out = list(plan)
-        if move < 0.75:  # shift
+        if move < 3:  # shift
             i = rng.randrange(len(out))
             out[i] = self._step(rng, out[i])
-        else:  # insert next to the waypoint before or after the gap
+        elif move < 4:  # insert next to the waypoint before or after the gap
             i = rng.randint(0, len(out))
             before = i > 0 and (i == len(out) or rng.random() < 0.5)
             out.insert(i, self._step(rng, out[i - 1] if before else out[i]))
+        else:  # straighten one corner: the first, in random order, that a neighbour makes cheaper
+            assert self.greedy is not None
+            for i in rng.sample(range(len(out)), len(out)):
+                best = self.greedy(out, i)
+                if best != out[i]:
+                    out[i] = best
+                    break
         return out
 
     def _step(self, rng: random.Random, wid: int) -> int:
@@ -166,8 +229,7 @@ def evolution_start(problem, params: dict, rng: random.Random, n: int) -> Evolut
     p_seed = float(params["p_seeded"]) if params["seeded"] else 0.0
     pool = circling + spiral_plans(problem) if params["seed_spirals"] and p_seed > 0 else circling
     genomes, n_seeded = initial_genomes(rng, n, problem.grid.count, pool, p_seed)
-    kind = str(params["mutation"])
-    mutation = Mutation(problem.grid.count, problem.grid.neighbours() if kind == "local" else (), kind)
+    mutation = Mutation.of(problem, str(params["mutation"]))
     return EvolutionStart(problem.grid.count, reference_point(problem), cap, genomes, n_seeded, mutation)
 
 

@@ -14,18 +14,18 @@ import numpy as np
 
 from mocpp_app.planners.circling import colliding_edges, level_plans
 
-PITCHES = (2, 3, 4, 5, 6)  # levels descended per turn
-PHASES = 4  # start angles per pitch, evenly spaced
+PITCHES = (2, 2.25, 2.5, 2.75, 3, 3.5, 4, 5, 6)  # levels descended per turn
+PHASES = 8  # start angles per pitch, evenly spaced
 
 
-def spiral_plans(problem, pitches: tuple[int, ...] = PITCHES, phases: int = PHASES) -> list[list[int]]:
+def spiral_plans(problem, pitches: tuple[float, ...] = PITCHES, phases: int = PHASES) -> list[list[int]]:
     """Descending spirals through the level loops, top level first, one per (pitch, start angle);
     those with an edge inside the safety buffer are dropped (a seed that collides is only a penalty:
     on a level with several parts, a sector may jump from one part to another through the structure)."""
     return [plan for plan in _spirals(problem, pitches, phases) if colliding_edges(problem, plan) == 0]
 
 
-def _spirals(problem, pitches: tuple[int, ...], phases: int) -> list[list[int]]:
+def _spirals(problem, pitches: tuple[float, ...], phases: int) -> list[list[int]]:
     levels = [_open(loop) for loop in reversed(level_plans(problem))]
     if not levels:
         return []
