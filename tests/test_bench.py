@@ -17,10 +17,17 @@ def test_cpu_share_splits_busy_idle_and_steal():
     assert now is None or (len(now) == 8 and all(x >= 0 for x in now))
 
 
+def _declared(name: str):
+    from mocpp_app.planners.nsga2 import Nsga2Planner
+
+    return next(p.default for p in Nsga2Planner.params if p.name == name)
+
+
 @pytest.mark.parametrize(
     "extra, operators",
     [
-        ([], "mutation reference seed_spirals False"),
+        ([], f"mutation {_declared('mutation')} seed_spirals {_declared('seed_spirals')}"),
+        (["--mutation", "reference", "--no-seed-spirals"], "mutation reference seed_spirals False"),
         (["--mutation", "local", "--seed-spirals"], "mutation local seed_spirals True"),
     ],
 )

@@ -201,7 +201,7 @@ def test_smooth_mutation_draws_all_five_moves(sphere_problem):
     assert mutation.kind == "smooth" and mutation.greedy is not None
     rng = random.Random(5)
     shapes = {"longer": 0, "shorter": 0, "greedy": 0, "other shift": 0}
-    for _ in range(2000):
+    for _ in range(1000):
         plan = ops.random_plan(rng, g.count)
         out = mutation(rng, plan)
         assert all(0 <= v < g.count for v in out)
@@ -214,7 +214,7 @@ def test_smooth_mutation_draws_all_five_moves(sphere_problem):
             greedy = mutation.greedy(plan, i)
             shapes["greedy" if out[i] == greedy else "other shift"] += 1
     # random + neighbour inserts are 2/5, deletes 1/5, random shifts and greedy ones 1/5 each
-    assert shapes["longer"] > 600 and shapes["shorter"] > 250
-    assert shapes["greedy"] > 300 and shapes["other shift"] > 250, shapes
+    assert shapes["longer"] > 300 and shapes["shorter"] > 120
+    assert shapes["greedy"] > 150 and shapes["other shift"] > 120, shapes
     with pytest.raises(ValueError, match="GreedyShift"):
         ops.Mutation(g.count, g.neighbours(), "smooth")

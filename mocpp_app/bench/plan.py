@@ -1,5 +1,5 @@
 """`mocpp bench plan`: one full paper-parameter seeded NSGA-II run, with its cost and quality figures
-(published operators unless --mutation local / --seed-spirals ask for the additions).
+(the planner's default operators unless --mutation / --[no-]seed-spirals say otherwise).
 
 Prints wall time, real evaluations, distinct edges computed, edge-cache hit rate, edges per second,
 the final hypervolume and the circling front's hypervolume at the same reference point (and their
@@ -8,6 +8,7 @@ ratio), plus the best energy among plans with (near-)complete coverage.
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 
@@ -25,10 +26,12 @@ def register(bsub) -> None:
     p.add_argument("--evaluations", type=int, default=3000, help="real evaluations (moead; default 3000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-seeded", dest="seeded", action="store_false", help="unseeded run")
+    p.add_argument("--mutation", choices=MUTATIONS, help="mutation moves (default: the planner's)")
     p.add_argument(
-        "--mutation", default="reference", choices=MUTATIONS, help="mutation moves (default reference)"
+        "--seed-spirals",
+        action=argparse.BooleanOptionalAction,
+        help="spiral sweeps in the seed pool (default: the planner's)",
     )
-    p.add_argument("--seed-spirals", action="store_true", help="add the spiral sweeps to the seed pool")
     p.add_argument("--out", help="also write the run file here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_settings_options(p)
@@ -48,6 +51,7 @@ def run(args) -> int:
         ref = reference_point(problem)
         t_ref = time.perf_counter() - t0
         params = {"seeded": args.seeded, "mutation": args.mutation, "seed_spirals": args.seed_spirals}
+        params = {k: v for k, v in params.items() if v is not None}  # the rest: planner defaults
         if args.planner == "nsga2":
             params["generations"] = args.generations
             term = Termination(max_generations=args.generations)
@@ -68,6 +72,7 @@ def run(args) -> int:
         hv_circ = hypervolume(circ, ref)
         if args.out:
             write_json_atomic(args.out, doc)
+    used = doc["planner"]["params"]
     obj = result.objectives()
     complete = obj[obj[:, 0] <= 0.005]
     best = float(complete[:, 1].min()) if len(complete) else float("nan")
@@ -79,7 +84,7 @@ def run(args) -> int:
         f"workers {problem.visibility.workers}",
         f"planner {args.planner} seeded {args.seeded} seed {args.seed}"
         f" generations {result.extra.get('generations', '-')}"
-        f" mutation {args.mutation} seed_spirals {args.seed_spirals}",
+        f" mutation {used['mutation']} seed_spirals {used['seed_spirals']}",
         f"wall_s {wall:.1f}",
         cpu_share_line(cpu0, cpu1) + " (steal: time the hypervisor gave to others)",
         f"reference_point_s {t_ref:.2f}",

@@ -83,13 +83,14 @@ class GreedyShift:
         paths = np.repeat(np.asarray(plan[lo:hi], dtype=np.int64)[None], len(cand), axis=0)
         paths[:, i - lo] = cand
         energy = path_energies(self.points[paths], self.w_trans, self.w_rot)
-        own = energy[0]
-        if adjacent:
-            ends = self.points[np.tile(adjacent, len(cand))]
-            ok = self.clear(np.repeat(self.points[cand], len(adjacent), axis=0), ends)
-            energy[~ok.reshape(len(cand), len(adjacent)).all(axis=1)] = np.inf
-        energy[0] = own  # staying put is always allowed
-        return int(cand[int(np.argmin(energy))])
+        better = np.flatnonzero(energy < energy[0])  # cheaper than staying put
+        if len(better) == 0:  # (always so for a one-waypoint plan: nothing to collide with)
+            return wid
+        better = better[np.argsort(energy[better], kind="stable")]  # the cheapest clear one wins
+        starts = np.repeat(self.points[cand[better]], len(adjacent), axis=0)
+        ok = self.clear(starts, self.points[np.tile(adjacent, len(better))])
+        ok = ok.reshape(len(better), len(adjacent)).all(axis=1)
+        return int(cand[better[np.argmax(ok)]]) if ok.any() else wid
 
 
 @dataclass(frozen=True, eq=False)

@@ -4,8 +4,10 @@ A circling plan flies whole loops and steps down between them, so its coverage c
 spiral descends one lattice level per 1/pitch of a turn, taking from each level's loop only the
 waypoints in that level's sector (angles about the structure's centre). On the sphere the pitch-3
 spiral from the top level scores (0.0198, 34.5) against circling dz=3's (0.027, 36.6), and the
-pitch-2 one (0.0018, 47.0) where circling needs 62.7 for full coverage, so seeding with them puts
-plans where the front is hardest to reach: near-complete coverage.
+pitch-2.5 one (0.0044, 40.0) where circling needs 62.7 for full coverage, so seeding with them puts
+plans where the front is hardest to reach: near-complete coverage. Fractional pitches and 8 start
+angles matter: with pitches 2-6 in whole levels and 4 start angles, the best spiral with coverage
+score <= 0.005 cost 47.0.
 """
 
 from __future__ import annotations
