@@ -24,6 +24,7 @@ from mocpp_app.planners.base import (
     ProgressCallback,
     Termination,
 )
+from mocpp_app.planners.operators import dedupe
 
 # Clockwise (rows grow downwards) Moore neighbourhood, starting straight "up".
 OFFSETS = ((-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1))
@@ -164,9 +165,7 @@ def circling_plans(problem) -> list[list[int]]:
     plans = []
     for dz in range(1, n + 1):
         offset = ((n - 1) % dz) // 2  # centre the chosen levels on the structure's height
-        plan: list[int] = []
-        for level in levels[offset::dz]:
-            plan.extend(v for v in level if not plan or v != plan[-1])
+        plan = dedupe(v for level in levels[offset::dz] for v in level)
         if len(plan) >= 2:
             plans.append(plan)
     _POOL[problem] = plans

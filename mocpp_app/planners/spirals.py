@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from mocpp_app.planners.circling import colliding_edges, level_plans
+from mocpp_app.planners.operators import dedupe
 
 PITCHES = (2, 2.25, 2.5, 2.75, 3, 3.5, 4, 5, 6)  # levels descended per turn
 PHASES = 8  # start angles per pitch, evenly spaced
@@ -38,13 +39,12 @@ def _spirals(problem, pitches: tuple[float, ...], phases: int) -> list[list[int]
     for pitch in pitches:
         sector = 2 * np.pi / pitch
         for start in np.arange(phases) * (2 * np.pi / phases):
-            plan: list[int] = []
+            parts = []
             for n, (loop, ang) in enumerate(zip(levels, angles)):
                 rel = np.mod(ang - (start + n * sector), 2 * np.pi)
                 take = np.flatnonzero(rel < sector)
-                for v in loop[take[np.argsort(rel[take], kind="stable")]]:
-                    if not plan or v != plan[-1]:
-                        plan.append(int(v))
+                parts.append(loop[take[np.argsort(rel[take], kind="stable")]])
+            plan = dedupe(np.concatenate(parts))
             if len(plan) >= 2:
                 plans.append(plan)
     return plans
