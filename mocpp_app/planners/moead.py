@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import copy
 import random
-import time
 from typing import Any
 
 from platypus import MOEAD, InjectedPopulation, Solution, Type, Variator
@@ -26,10 +25,6 @@ from platypus import Problem as PlatypusProblem
 from mocpp_app.planners import operators as ops
 from mocpp_app.planners.base import Param, Planner, PlannerResult, ProgressCallback, Termination
 from mocpp_app.planners.nsga2 import COMMON_PARAMS
-
-
-class _Cancelled(Exception):
-    pass
 
 
 class PlanType(Type):
@@ -215,22 +210,8 @@ class MoeadPlanner(Planner):
         n = int(params["pop_size"])
         stop = ops.limited(termination, evaluations=int(params["evaluations"]))
         rng = random.Random(seed)
-        started = time.monotonic()
-        start = ops.evolution_start(problem, params, rng, n)
-
-        archive = ops.FrontArchive()
-        history = []
-
-        def score(batch: list[list[int]]) -> list:
-            try:
-                evs = problem.evaluate_many(batch)
-            except Exception:
-                if stop.cancel.is_set():
-                    raise _Cancelled from None
-                raise
-            records = [ops.plan_record(problem, g, ev) for g, ev in zip(batch, evs)]
-            archive.add(batch, records)
-            return [(ops.objectives(ev, start.energy_cap), r) for ev, r in zip(evs, records)]
+        run = ops.EvolutionRun.begin(problem, params, rng, n, stop, callback)
+        start = run.start
 
         pproblem = PlatypusProblem(1, 2)
         pproblem.types[:] = [PlanType(rng, start.n_ids)]
@@ -242,7 +223,7 @@ class MoeadPlanner(Planner):
         algo = BatchedMOEAD(
             pproblem,
             rng,
-            score,
+            run.score,
             stop.max_evaluations,
             population_size=n,
             neighborhood_size=min(int(params["neighbourhood"]), n),
@@ -256,44 +237,16 @@ class MoeadPlanner(Planner):
 
         def finish(generation: int, cancelled: bool) -> PlannerResult:
             pop = [(list(s.variables[0]), s.record) for s in getattr(algo, "population", []) or []]
-            plans = ops.merge_plans([(g, r) for g, r in pop if r is not None], archive)
             extra = {
-                "generations": generation,
-                "seeded_initial": start.n_seeded,
-                "energy_cap": start.energy_cap,
-                "population": len(pop),
                 "matings": algo.matings,
                 "self_matings": algo.self_matings,
                 "neighbour_matings": algo.neighbour_matings,
                 "platypus_nfe": algo.nfe,
             }
-            return PlannerResult(
-                self.name,
-                params,
-                seed,
-                plans,
-                history,
-                algo.real_evaluations,
-                time.monotonic() - started,
-                cancelled,
-                extra,
-            )
+            return run.result(self.name, params, seed, pop, generation, cancelled, extra)
 
         def report(generation: int) -> None:
-            records = [s.record for s in algo.population]
-            prog = ops.progress(
-                generation,
-                algo.real_evaluations,
-                started,
-                records,
-                archive,
-                start.reference_point,
-                stop,
-                f"generation {generation}",
-            )
-            history.append(prog)
-            if callback is not None:
-                callback(prog)
+            run.report(generation, [s.record for s in algo.population])
 
         if stop.cancel.is_set():
             return finish(0, True)
@@ -310,6 +263,6 @@ class MoeadPlanner(Planner):
                 report(generation)
                 if idle >= 1000:  # nothing changes any more (e.g. both probabilities 0)
                     break
-        except _Cancelled:
+        except ops.Cancelled:
             return finish(generation, True)
         return finish(generation, stop.cancel.is_set())

@@ -9,7 +9,6 @@ about 3000 real evaluations, not 16000), and NSGA-II survival over parents + off
 from __future__ import annotations
 
 import random
-import time
 from typing import Any
 
 from deap import base, creator, tools
@@ -102,74 +101,29 @@ class Nsga2Planner(Planner):
             raise MocppError(f"nsga2 needs pop_size a multiple of 4 (selTournamentDCD), got {n}")
         stop = ops.limited(termination, generations=int(params["generations"]))
         rng = random.Random(seed)
-        started = time.monotonic()
-        start = ops.evolution_start(problem, params, rng, n)
+        run = ops.EvolutionRun.begin(problem, params, rng, n, stop, callback)
+        start = run.start
 
-        archive = ops.FrontArchive()
-        history = []
-        evaluations = 0
-
-        def evaluate(inds: list) -> bool:
-            """Score inds with one batched call; False if cancelled while it ran (workers stopped)."""
-            nonlocal evaluations
-            if not inds:
-                return True
-            try:
-                evs = problem.evaluate_many([list(i) for i in inds])
-            except Exception:
-                if stop.cancel.is_set():
-                    return False
-                raise
-            evaluations += len(inds)
-            for ind, ev in zip(inds, evs):
-                ind.fitness.values = ops.objectives(ev, start.energy_cap)
-                ind.record = ops.plan_record(problem, ind, ev)
-            archive.add([list(i) for i in inds], [i.record for i in inds])
-            return True
+        def evaluate(inds: list) -> None:
+            """Score inds with one batched call (raises ops.Cancelled if cancelled while it ran)."""
+            for ind, (objs, record) in zip(inds, run.score(inds)):
+                ind.fitness.values = objs
+                ind.record = record
 
         def finish(pop: list, generation: int, cancelled: bool) -> PlannerResult:
-            plans = ops.merge_plans([(list(i), i.record) for i in pop if i.record is not None], archive)
-            extra = {
-                "generations": generation,
-                "seeded_initial": start.n_seeded,
-                "energy_cap": start.energy_cap,
-                "population": len(pop),
-                "front_plans_outside_population": len(plans) - len({tuple(i) for i in pop}),
-            }
-            return PlannerResult(
-                self.name,
-                params,
-                seed,
-                plans,
-                history,
-                evaluations,
-                time.monotonic() - started,
-                cancelled,
-                extra,
-            )
-
-        def report(pop: list, generation: int) -> None:
-            prog = ops.progress(
-                generation,
-                evaluations,
-                started,
-                [i.record for i in pop],
-                archive,
-                start.reference_point,
-                stop,
-                f"generation {generation}",
-            )
-            history.append(prog)
-            if callback is not None:
-                callback(prog)
+            return run.result(self.name, params, seed, [(i, i.record) for i in pop], generation, cancelled)
 
         pop = [creator.MocppPlan(g) for g in start.genomes]
-        if stop.cancel.is_set() or not evaluate(pop):
+        if stop.cancel.is_set():
+            return finish([], 0, True)
+        try:
+            evaluate(pop)
+        except ops.Cancelled:
             return finish([], 0, True)
         pop = tools.selNSGA2(pop, n)  # assigns crowding distances for the first tournament
         generation = 0
-        report(pop, generation)
-        while not stop.should_stop(generation, evaluations):
+        run.report(generation, [i.record for i in pop])
+        while not stop.should_stop(generation, run.evaluations):
             offspring = [self._clone(i) for i in sel_tournament_dcd(rng, pop, n)]
             parents = [list(i) for i in offspring]
             for i in range(0, n - 1, 2):
@@ -186,11 +140,13 @@ class Nsga2Planner(Planner):
                     del ind.fitness.values
                     ind.record = None
                     changed.append(ind)
-            if not evaluate(changed):
+            try:
+                evaluate(changed)
+            except ops.Cancelled:
                 return finish(pop, generation, True)
             pop = tools.selNSGA2(pop + offspring, n)  # also sets crowding within each front
             generation += 1
-            report(pop, generation)
+            run.report(generation, [i.record for i in pop])
         return finish(pop, generation, stop.cancel.is_set())
 
     @staticmethod

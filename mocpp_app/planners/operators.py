@@ -10,12 +10,13 @@ import random
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import moocore
 import numpy as np
 
 from mocpp_app.energy import path_energies
-from mocpp_app.planners.base import PlanRecord, Progress, Termination
+from mocpp_app.planners.base import PlannerResult, PlanRecord, Progress, ProgressCallback, Termination
 
 MIN_LENGTH = 2
 MAX_RANDOM_LENGTH = 15
@@ -262,31 +263,101 @@ class FrontArchive:
         return np.array([r.objectives for r in self.records], dtype=float).reshape(-1, 2)
 
 
-def progress(
-    generation: int,
-    evaluations: int,
-    started: float,
-    population: Sequence[PlanRecord],
-    archive: FrontArchive,
-    ref: tuple[float, float],
-    termination: Termination,
-    message: str = "",
-) -> Progress:
-    """One generation's Progress: population scores, the archive's front and its hypervolume."""
-    from mocpp_app.analysis.hypervolume import hypervolume
+class Cancelled(Exception):
+    """The run's cancel event stopped a batch evaluation (its coverage workers were stopped)."""
 
-    front = archive.front()
-    return Progress(
-        generation=generation,
-        evaluations=evaluations,
-        elapsed_s=time.monotonic() - started,
-        population=np.array([r.objectives for r in population], dtype=float).reshape(-1, 2),
-        front=front,
-        hypervolume=hypervolume(front, ref),
-        fraction=termination.fraction(generation, evaluations),
-        message=message,
-        plans=tuple(archive.records),
-    )
+
+@dataclass
+class EvolutionRun:
+    """The bookkeeping both evolutionary planners share, apart from their algorithm: batch scoring
+    with real-evaluation counting and the front archive, one Progress per generation (history and
+    callback), and the final PlannerResult."""
+
+    problem: Any
+    start: EvolutionStart
+    stop: Termination
+    callback: ProgressCallback | None = None
+    started: float = field(default_factory=time.monotonic)
+    archive: FrontArchive = field(default_factory=FrontArchive)
+    history: list[Progress] = field(default_factory=list)
+    evaluations: int = 0  # real evaluations so far
+
+    @classmethod
+    def begin(
+        cls,
+        problem,
+        params: dict,
+        rng: random.Random,
+        n: int,
+        stop: Termination,
+        callback: ProgressCallback | None,
+    ) -> EvolutionRun:
+        """A run's bookkeeping, its clock started before its EvolutionStart is computed."""
+        started = time.monotonic()
+        return cls(problem, evolution_start(problem, params, rng, n), stop, callback, started)
+
+    def score(self, genomes: Sequence[Sequence[int]]) -> list[tuple[tuple[float, float], PlanRecord]]:
+        """(selection objectives, PlanRecord) per genome, from one batched evaluation, each added to
+        the archive. Raises Cancelled when the cancel event stopped the batch."""
+        genomes = [list(g) for g in genomes]
+        if not genomes:
+            return []
+        try:
+            evs = self.problem.evaluate_many(genomes)
+        except Exception:
+            if self.stop.cancel.is_set():
+                raise Cancelled from None
+            raise
+        self.evaluations += len(genomes)
+        records = [plan_record(self.problem, g, ev) for g, ev in zip(genomes, evs)]
+        self.archive.add(genomes, records)
+        return [(objectives(ev, self.start.energy_cap), r) for ev, r in zip(evs, records)]
+
+    def report(self, generation: int, population: Sequence[PlanRecord]) -> None:
+        """One generation's Progress (population scores, the archive's front and its hypervolume),
+        kept in the history and handed to the callback."""
+        from mocpp_app.analysis.hypervolume import hypervolume
+
+        front = self.archive.front()
+        prog = Progress(
+            generation=generation,
+            evaluations=self.evaluations,
+            elapsed_s=time.monotonic() - self.started,
+            population=np.array([r.objectives for r in population], dtype=float).reshape(-1, 2),
+            front=front,
+            hypervolume=hypervolume(front, self.start.reference_point),
+            fraction=self.stop.fraction(generation, self.evaluations),
+            message=f"generation {generation}",
+            plans=tuple(self.archive.records),
+        )
+        self.history.append(prog)
+        if self.callback is not None:
+            self.callback(prog)
+
+    def result(
+        self,
+        planner: str,
+        params: dict[str, Any],
+        seed: int,
+        population: Sequence[tuple[Sequence[int], PlanRecord | None]],
+        generation: int,
+        cancelled: bool,
+        extra: dict[str, Any] | None = None,
+    ) -> PlannerResult:
+        """The PlannerResult: the final population's scored plans plus the front plans it lost."""
+        plans = merge_plans([(g, r) for g, r in population if r is not None], self.archive)
+        info = {
+            "generations": generation,
+            "seeded_initial": self.start.n_seeded,
+            "energy_cap": self.start.energy_cap,
+            "population": len(population),
+            "front_plans_outside_population": len(plans) - len({tuple(g) for g, _ in population}),
+            **(extra or {}),
+        }
+        elapsed = time.monotonic() - self.started
+        return PlannerResult(
+            planner, params, seed, plans, self.history, self.evaluations, elapsed, cancelled, info
+        )
 
 
 def merge_plans(
