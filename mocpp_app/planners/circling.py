@@ -19,12 +19,11 @@ from mocpp_app.energy import path_energy
 from mocpp_app.planners.base import (
     Planner,
     PlannerResult,
-    PlanRecord,
     Progress,
     ProgressCallback,
     Termination,
 )
-from mocpp_app.planners.operators import dedupe
+from mocpp_app.planners.operators import dedupe, plan_record
 
 # Clockwise (rows grow downwards) Moore neighbourhood, starting straight "up".
 OFFSETS = ((-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1))
@@ -215,12 +214,7 @@ class CirclingPlanner(Planner):
         if termination.cancel.is_set() or not plans:
             return PlannerResult(self.name, dict(params), seed, [], [], 0, time.monotonic() - t0, True)
         evals = problem.evaluate_many(plans)
-        records = []
-        for plan, ev in zip(plans, evals):
-            pts, wp = problem.positions(plan)
-            records.append(
-                PlanRecord(pts, tuple(int(i) for i in wp), ev.coverage_score, ev.energy, ev.collisions)
-            )
+        records = [plan_record(problem, plan, ev) for plan, ev in zip(plans, evals)]
         result = PlannerResult(self.name, dict(params), seed, records, [], len(plans), 0.0)
         obj = result.objectives()
         front = obj[result.nondominated()]
