@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from mocpp_app.analysis.hypervolume import hypervolume
+from mocpp_app.planners import evolution as evo
 from mocpp_app.planners import operators as ops
 
 
@@ -67,14 +68,14 @@ def test_operators_chain_keeps_ids_valid():
 def test_seeding_draws_copies_from_the_pool():
     rng = random.Random(0)
     pool = [[100, 101, 102], [200, 201]]
-    genomes, seeded = ops.initial_genomes(rng, 400, 50, pool, 0.35)
+    genomes, seeded = evo.initial_genomes(rng, 400, 50, pool, 0.35)
     from_pool = [g for g in genomes if g in pool]
     assert len(from_pool) == seeded and 100 < seeded < 180  # about 35 %
     assert {tuple(g) for g in from_pool} == {tuple(p) for p in pool}
     assert all(max(g) < 50 for g in genomes if g not in pool)
     genomes[0].append(1)
     assert pool == [[100, 101, 102], [200, 201]]  # copies, not the pool's lists
-    none, k = ops.initial_genomes(random.Random(0), 50, 50, pool, 0.0)
+    none, k = evo.initial_genomes(random.Random(0), 50, 50, pool, 0.0)
     assert k == 0 and all(g not in pool for g in none)
 
 
@@ -94,7 +95,7 @@ def test_front_archive_keeps_only_nondominated_unique_genomes():
     def rec(c, e):
         return PlanRecord(np.zeros((2, 3)), (0, 1), c, e, 0)
 
-    arch = ops.FrontArchive()
+    arch = evo.FrontArchive()
     arch.add([[1, 2], [3, 4], [5, 6]], [rec(0.5, 10), rec(0.4, 12), rec(0.6, 11)])
     assert sorted(map(tuple, arch.front().tolist())) == [(0.4, 12.0), (0.5, 10.0)]
     arch.add([[1, 2], [7, 8]], [rec(0.5, 10), rec(0.1, 5)])

@@ -23,7 +23,8 @@ from mocpp_app.planners.base import (
     ProgressCallback,
     Termination,
 )
-from mocpp_app.planners.operators import dedupe, plan_record
+from mocpp_app.planners.evolution import plan_record
+from mocpp_app.planners.operators import dedupe
 
 # Clockwise (rows grow downwards) Moore neighbourhood, starting straight "up".
 OFFSETS = ((-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1))

@@ -22,6 +22,7 @@ from typing import Any
 from platypus import MOEAD, InjectedPopulation, Solution, Type, Variator
 from platypus import Problem as PlatypusProblem
 
+from mocpp_app.planners import evolution as evo
 from mocpp_app.planners import operators as ops
 from mocpp_app.planners.base import Param, Planner, PlannerResult, ProgressCallback, Termination
 from mocpp_app.planners.nsga2 import COMMON_PARAMS
@@ -208,9 +209,9 @@ class MoeadPlanner(Planner):
         """Evolve until the evaluation budget or `termination` stops it; partial result on cancel."""
         params = self.resolve_params(params)
         n = int(params["pop_size"])
-        stop = ops.limited(termination, evaluations=int(params["evaluations"]))
+        stop = evo.limited(termination, evaluations=int(params["evaluations"]))
         rng = random.Random(seed)
-        run = ops.EvolutionRun.begin(problem, params, rng, n, stop, callback)
+        run = evo.EvolutionRun.begin(problem, params, rng, n, stop, callback)
         start = run.start
 
         pproblem = PlatypusProblem(1, 2)
@@ -263,6 +264,6 @@ class MoeadPlanner(Planner):
                 report(generation)
                 if idle >= 1000:  # nothing changes any more (e.g. both probabilities 0)
                     break
-        except ops.Cancelled:
+        except evo.Cancelled:
             return finish(generation, True)
         return finish(generation, stop.cancel.is_set())

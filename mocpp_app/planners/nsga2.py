@@ -14,6 +14,7 @@ from typing import Any
 from deap import base, creator, tools
 
 from mocpp_app.errors import MocppError
+from mocpp_app.planners import evolution as evo
 from mocpp_app.planners import operators as ops
 from mocpp_app.planners.base import Param, Planner, PlannerResult, ProgressCallback, Termination
 
@@ -99,13 +100,13 @@ class Nsga2Planner(Planner):
         n = int(params["pop_size"])
         if n % 4:
             raise MocppError(f"nsga2 needs pop_size a multiple of 4 (selTournamentDCD), got {n}")
-        stop = ops.limited(termination, generations=int(params["generations"]))
+        stop = evo.limited(termination, generations=int(params["generations"]))
         rng = random.Random(seed)
-        run = ops.EvolutionRun.begin(problem, params, rng, n, stop, callback)
+        run = evo.EvolutionRun.begin(problem, params, rng, n, stop, callback)
         start = run.start
 
         def evaluate(inds: list) -> None:
-            """Score inds with one batched call (raises ops.Cancelled if cancelled while it ran)."""
+            """Score inds with one batched call (raises evo.Cancelled if cancelled while it ran)."""
             for ind, (objs, record) in zip(inds, run.score(inds)):
                 ind.fitness.values = objs
                 ind.record = record
@@ -118,7 +119,7 @@ class Nsga2Planner(Planner):
             return finish([], 0, True)
         try:
             evaluate(pop)
-        except ops.Cancelled:
+        except evo.Cancelled:
             return finish([], 0, True)
         pop = tools.selNSGA2(pop, n)  # assigns crowding distances for the first tournament
         generation = 0
@@ -142,7 +143,7 @@ class Nsga2Planner(Planner):
                     changed.append(ind)
             try:
                 evaluate(changed)
-            except ops.Cancelled:
+            except evo.Cancelled:
                 return finish(pop, generation, True)
             pop = tools.selNSGA2(pop + offspring, n)  # also sets crowding within each front
             generation += 1

@@ -1,0 +1,239 @@
+"""What both evolutionary planners (NSGA-II and MOEA/D) share around their algorithm: how a run
+starts (initial population, energy cap, reference point, mutation), the front archive, the run's
+bookkeeping (`EvolutionRun`: batch scoring, per-generation Progress, the PlannerResult) and the
+termination limits.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import moocore
+import numpy as np
+
+from mocpp_app.planners.base import PlannerResult, PlanRecord, Progress, ProgressCallback, Termination
+from mocpp_app.planners.operators import Mutation, random_plan
+
+
+def objectives(ev, energy_cap: float | None) -> tuple[float, float]:
+    """Selection objectives of an Evaluation; with a cap (the reference code's rule), a plan costing
+    more than the densest circling plan gets the worst coverage score, 1.0. Reported scores stay true."""
+    coverage = ev.coverage_score
+    if energy_cap is not None and ev.energy > energy_cap:
+        coverage = 1.0
+    return (float(coverage), float(ev.energy))
+
+
+def plan_record(problem, genome: Sequence[int], ev) -> PlanRecord:
+    """The PlanRecord of an evaluated genome (its true scores)."""
+    pts, ids = problem.positions(list(genome))
+    return PlanRecord(pts, tuple(int(i) for i in ids), ev.coverage_score, ev.energy, ev.collisions)
+
+
+def initial_genomes(
+    rng: random.Random, n: int, n_ids: int, pool: list[list[int]], p_seeded: float
+) -> tuple[list[list[int]], int]:
+    """n genomes: each, with probability p_seeded, a copy of a pool plan (drawn with replacement),
+    else random. Returns the genomes and how many were seeded."""
+    out, seeded = [], 0
+    for _ in range(n):
+        if pool and rng.random() < p_seeded:
+            out.append(list(pool[rng.randrange(len(pool))]))
+            seeded += 1
+        else:
+            out.append(random_plan(rng, n_ids))
+    return out, seeded
+
+
+@dataclass(frozen=True)
+class EvolutionStart:
+    """What both evolutionary planners begin from (computed once per run)."""
+
+    n_ids: int  # candidate waypoints: genome IDs are 0..n_ids-1
+    reference_point: tuple[float, float]  # hypervolume reference of the structure
+    energy_cap: float | None  # energy of the densest circling plan, when capping is on
+    genomes: list[list[int]]  # the initial population
+    n_seeded: int  # how many of them are seed-pool plans
+    mutation: Mutation  # the run's mutation operator
+
+
+def evolution_start(problem, params: dict, rng: random.Random, n: int) -> EvolutionStart:
+    """The initial genomes (seeded with p_seeded when `seeded`, from the circling sweeps and, with
+    `seed_spirals`, the spiral sweeps), the energy cap, the reference point and the mutation, from
+    the parameters both planners declare."""
+    from mocpp_app.analysis.hypervolume import reference_point
+    from mocpp_app.planners.circling import circling_plans, plan_energies
+    from mocpp_app.planners.spirals import spiral_plans
+
+    circling = circling_plans(problem)
+    cap = float(plan_energies(problem, circling[:1])[0]) if params["energy_cap"] and circling else None
+    p_seed = float(params["p_seeded"]) if params["seeded"] else 0.0
+    pool = circling + spiral_plans(problem) if params["seed_spirals"] and p_seed > 0 else circling
+    genomes, n_seeded = initial_genomes(rng, n, problem.grid.count, pool, p_seed)
+    mutation = Mutation.of(problem, str(params["mutation"]))
+    return EvolutionStart(problem.grid.count, reference_point(problem), cap, genomes, n_seeded, mutation)
+
+
+@dataclass
+class FrontArchive:
+    """Non-dominated plans found so far (by true objectives), each genome kept once."""
+
+    records: list[PlanRecord] = field(default_factory=list)
+    genomes: list[tuple[int, ...]] = field(default_factory=list)
+
+    def add(self, genomes: Sequence[Sequence[int]], records: Sequence[PlanRecord]) -> None:
+        known = set(self.genomes)
+        cand_g = list(self.genomes)
+        cand_r = list(self.records)
+        for g, r in zip(genomes, records):
+            key = tuple(int(v) for v in g)
+            if key not in known:
+                known.add(key)
+                cand_g.append(key)
+                cand_r.append(r)
+        if not cand_r:
+            return
+        obj = np.array([r.objectives for r in cand_r], dtype=float)
+        keep = np.asarray(moocore.is_nondominated(obj, keep_weakly=False), dtype=bool)
+        self.genomes = [g for g, k in zip(cand_g, keep) if k]
+        self.records = [r for r, k in zip(cand_r, keep) if k]
+
+    def front(self) -> np.ndarray:
+        return np.array([r.objectives for r in self.records], dtype=float).reshape(-1, 2)
+
+
+class Cancelled(Exception):
+    """The run's cancel event stopped a batch evaluation (its coverage workers were stopped)."""
+
+
+@dataclass
+class EvolutionRun:
+    """The bookkeeping both evolutionary planners share, apart from their algorithm: batch scoring
+    with real-evaluation counting and the front archive, one Progress per generation (history and
+    callback), and the final PlannerResult."""
+
+    problem: Any
+    start: EvolutionStart
+    stop: Termination
+    callback: ProgressCallback | None = None
+    started: float = field(default_factory=time.monotonic)
+    archive: FrontArchive = field(default_factory=FrontArchive)
+    history: list[Progress] = field(default_factory=list)
+    evaluations: int = 0  # real evaluations so far
+
+    @classmethod
+    def begin(
+        cls,
+        problem,
+        params: dict,
+        rng: random.Random,
+        n: int,
+        stop: Termination,
+        callback: ProgressCallback | None,
+    ) -> EvolutionRun:
+        """A run's bookkeeping, its clock started before its EvolutionStart is computed."""
+        started = time.monotonic()
+        return cls(problem, evolution_start(problem, params, rng, n), stop, callback, started)
+
+    def score(self, genomes: Sequence[Sequence[int]]) -> list[tuple[tuple[float, float], PlanRecord]]:
+        """(selection objectives, PlanRecord) per genome, from one batched evaluation, each added to
+        the archive. Raises Cancelled when the cancel event stopped the batch."""
+        genomes = [list(g) for g in genomes]
+        if not genomes:
+            return []
+        try:
+            evs = self.problem.evaluate_many(genomes)
+        except Exception:
+            if self.stop.cancel.is_set():
+                raise Cancelled from None
+            raise
+        self.evaluations += len(genomes)
+        records = [plan_record(self.problem, g, ev) for g, ev in zip(genomes, evs)]
+        self.archive.add(genomes, records)
+        return [(objectives(ev, self.start.energy_cap), r) for ev, r in zip(evs, records)]
+
+    def report(self, generation: int, population: Sequence[PlanRecord]) -> None:
+        """One generation's Progress (population scores, the archive's front and its hypervolume),
+        kept in the history and handed to the callback."""
+        from mocpp_app.analysis.hypervolume import hypervolume
+
+        front = self.archive.front()
+        prog = Progress(
+            generation=generation,
+            evaluations=self.evaluations,
+            elapsed_s=time.monotonic() - self.started,
+            population=np.array([r.objectives for r in population], dtype=float).reshape(-1, 2),
+            front=front,
+            hypervolume=hypervolume(front, self.start.reference_point),
+            fraction=self.stop.fraction(generation, self.evaluations),
+            message=f"generation {generation}",
+            plans=tuple(self.archive.records),
+        )
+        self.history.append(prog)
+        if self.callback is not None:
+            self.callback(prog)
+
+    def result(
+        self,
+        planner: str,
+        params: dict[str, Any],
+        seed: int,
+        population: Sequence[tuple[Sequence[int], PlanRecord | None]],
+        generation: int,
+        cancelled: bool,
+        extra: dict[str, Any] | None = None,
+    ) -> PlannerResult:
+        """The PlannerResult: the final population's scored plans plus the front plans it lost."""
+        plans = merge_plans([(g, r) for g, r in population if r is not None], self.archive)
+        info = {
+            "generations": generation,
+            "seeded_initial": self.start.n_seeded,
+            "energy_cap": self.start.energy_cap,
+            "population": len(population),
+            "front_plans_outside_population": len(plans) - len({tuple(g) for g, _ in population}),
+            **(extra or {}),
+        }
+        elapsed = time.monotonic() - self.started
+        return PlannerResult(
+            planner, params, seed, plans, self.history, self.evaluations, elapsed, cancelled, info
+        )
+
+
+def merge_plans(
+    population: Sequence[tuple[Sequence[int], PlanRecord]], archive: FrontArchive
+) -> list[PlanRecord]:
+    """The plans a run returns: the final population, plus front plans it lost (each genome once)."""
+    out, seen = [], set()
+    for g, r in population:
+        key = tuple(int(v) for v in g)
+        if key not in seen:
+            seen.add(key)
+            out.append(r)
+    for g, r in zip(archive.genomes, archive.records):
+        if g not in seen:
+            seen.add(g)
+            out.append(r)
+    return out
+
+
+def limited(
+    termination: Termination, generations: int | None = None, evaluations: int | None = None
+) -> Termination:
+    """A Termination with the planner's own generation/evaluation params as extra limits (the tighter
+    wins), sharing the caller's cancel event and start time."""
+
+    def tight(a: int | None, b: int | None) -> int | None:
+        vals = [v for v in (a, b) if v is not None]
+        return min(vals) if vals else None
+
+    return Termination(
+        max_generations=tight(termination.max_generations, generations),
+        max_evaluations=tight(termination.max_evaluations, evaluations),
+        max_seconds=termination.max_seconds,
+        cancel=termination.cancel,
+        started=termination.started,
+    )
