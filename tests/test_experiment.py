@@ -268,6 +268,46 @@ def mocpp(*args: str) -> subprocess.CompletedProcess:
     )
 
 
+def test_report_near_complete_energy(tmp_path: Path) -> None:
+    """Each run's cheapest plan with coverage score <= 0.005 (a NaN-free list only where every run
+    has one), its median/min and tests; a run without one ranks worst."""
+
+    def run(treatment: str, index: int, plans: list[tuple[float, float]]) -> dict:
+        doc = fake_run(treatment, index, 0.0, np.random.default_rng(index))
+        doc["plans"] = [
+            {"id": i, "nondominated": True, "coverage_score": c, "energy": e, "collisions": 0}
+            for i, (c, e) in enumerate(plans)
+        ]
+        return doc
+
+    treatments = [{"name": n, "planner": "x", "params": {}} for n in ("cheap", "dear", "partial")]
+    meta = {"format": "mocpp-experiment/1", "structure": {"name": "fake"}, "reference_point": [1.01, 100.0]}
+    write_json_atomic(tmp_path / "experiment.json", {**meta, "treatments": treatments})
+    for i in range(5):
+        # 0.006 is just outside the bound: never counted even though it is cheaper
+        cheap = [(0.0, 40.0 + i), (0.005, 35.0 + i), (0.006, 20.0), (0.5, 10.0)]
+        dear = [(0.001, 50.0 + i), (0.3, 30.0)]
+        partial = [(0.002, 45.0)] if i < 2 else [(0.01, 30.0)]
+        write_json_atomic(tmp_path / "runs/cheap" / f"{i}.json", run("cheap", i, cheap))
+        write_json_atomic(tmp_path / "runs/dear" / f"{i}.json", run("dear", i, dear))
+        write_json_atomic(tmp_path / "runs/partial" / f"{i}.json", run("partial", i, partial))
+    summary = build_report(tmp_path, compare=["cheap", "dear"])
+    cheap, dear, partial = (summary["treatments"][n] for n in ("cheap", "dear", "partial"))
+    assert summary["near_complete_score"] == 0.005
+    assert cheap["near_complete_energy"] == [35.0, 36.0, 37.0, 38.0, 39.0]
+    assert (cheap["near_complete_energy_median"], cheap["near_complete_energy_min"]) == (37.0, 35.0)
+    assert dear["near_complete_energy_median"] == 52.0 and dear["near_complete_runs"] == 5
+    assert partial["near_complete_energy"] == [45.0, 45.0, None, None, None]
+    assert partial["near_complete_runs"] == 2
+    assert partial["near_complete_energy_median"] is None  # 3 of 5 runs have none: median is "none"
+    assert partial["near_complete_energy_min"] == 45.0
+    (pair,) = summary["near_complete_pairwise"]  # partial is left out
+    assert (pair["a"], pair["b"], pair["a12"], pair["median_diff"]) == ("cheap", "dear", 0.0, -15.0)
+    assert pair["p_value"] < 0.05
+    page = (tmp_path / "report.html").read_text()
+    assert "Pairwise tests (near-complete energy)" in page and "2/5" in page
+
+
 @pytest.mark.slow
 def test_cli_experiment_and_report_with_real_planners(tmp_path: Path) -> None:
     needs_runner()

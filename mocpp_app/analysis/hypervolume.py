@@ -1,4 +1,5 @@
-"""Hypervolume of a front (both objectives minimised) against a fixed per-structure reference point.
+"""Front indicators (both objectives minimised): the hypervolume against a fixed per-structure
+reference point, and the energy of the cheapest near-complete plan.
 
 The reference point is (1.01, 1.01 x the largest energy of any circling plan of the structure): a
 coverage score never exceeds 1, and no sensible plan costs more than the densest sweep. It depends
@@ -15,6 +16,9 @@ import numpy as np
 
 REF_COVERAGE = 1.01
 REF_ENERGY_FACTOR = 1.01
+# A plan "covers the structure" for the near-complete indicator when its coverage score (the
+# uncovered share of the area) is at most this: on the sphere, 0.5 % is the bottom cap's rim.
+NEAR_COMPLETE_SCORE = 0.005
 
 _REFS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
@@ -41,3 +45,12 @@ def hypervolume(front, ref: tuple[float, float] | np.ndarray) -> float:
     if len(pts) == 0:
         return 0.0
     return float(moocore.hypervolume(pts, ref=ref))
+
+
+def near_complete_energy(objectives, score: float = NEAR_COMPLETE_SCORE) -> float:
+    """The lowest energy among plans (n, 2: coverage score, energy) whose coverage score is at most
+    `score`; NaN when there is none. Hypervolume weighs the whole front; this is the one plan an
+    operator wanting the whole structure inspected would fly."""
+    obj = np.asarray(objectives, dtype=float).reshape(-1, 2)
+    energies = obj[obj[:, 0] <= score, 1]
+    return float(energies.min()) if len(energies) else float("nan")

@@ -2,7 +2,8 @@
 
 Everything is recomputed from the run files with the experiment's single reference point, so
 treatments are compared on equal terms even if a run file was written with another one:
-final hypervolume per run (median and BCa 95% CI), pairwise Mann-Whitney U and A12, hypervolume over
+final hypervolume per run (median and BCa 95% CI), pairwise Mann-Whitney U and A12, the energy of
+each run's cheapest near-complete plan (coverage score <= 0.005) with the same tests, hypervolume over
 evaluations (median and IQR band), best/median/worst attainment surfaces, the EAF difference of two
 chosen treatments, and every plan of every treatment in one scatter. plotly.js is embedded once.
 """
@@ -20,7 +21,7 @@ import numpy as np
 
 from mocpp_app.analysis.attainment import attainment_surfaces, eaf_difference, staircase
 from mocpp_app.analysis.experiment import load_runs
-from mocpp_app.analysis.hypervolume import hypervolume
+from mocpp_app.analysis.hypervolume import NEAR_COMPLETE_SCORE, hypervolume, near_complete_energy
 from mocpp_app.analysis.stats import median_ci, pairwise_tests
 from mocpp_app.errors import MocppError
 from mocpp_app.runs import now_iso, write_json_atomic
@@ -43,6 +44,7 @@ class RunData:
     objectives: np.ndarray  # (n, 2) every plan
     nondominated: np.ndarray  # (n,) bool
     hypervolume: float
+    near_complete_energy: float  # cheapest plan with coverage score <= NEAR_COMPLETE_SCORE; NaN if none
     evaluations: int
     runtime_s: float
     curve: np.ndarray  # (k, 2) evaluations, hypervolume (with the experiment's reference point)
@@ -58,6 +60,10 @@ class TreatmentData:
     @property
     def hv(self) -> np.ndarray:
         return np.array([r.hypervolume for r in self.runs], dtype=float)
+
+    @property
+    def near_complete(self) -> np.ndarray:
+        return np.array([r.near_complete_energy for r in self.runs], dtype=float)
 
     def fronts(self) -> list[np.ndarray]:
         return [r.objectives[r.nondominated] for r in self.runs]
@@ -88,6 +94,7 @@ def _run_data(path: Path, run: dict[str, Any], ref: np.ndarray) -> RunData:
         objectives=obj,
         nondominated=nd,
         hypervolume=hv,
+        near_complete_energy=near_complete_energy(obj),
         evaluations=evals,
         runtime_s=float(run.get("runtime_s") or 0.0),
         curve=np.asarray(curve, dtype=float).reshape(-1, 2),
@@ -153,11 +160,14 @@ def _r(x: float, nd: int = 6) -> float | None:
 def summarize(
     out: str | Path, meta: dict[str, Any], ref: np.ndarray, treatments: list[TreatmentData], compare
 ) -> dict[str, Any]:
-    """summary.json: per treatment runs, hypervolume median and CI, evaluations and runtime; tests."""
+    """summary.json: per treatment runs, hypervolume median and CI, near-complete energies,
+    evaluations and runtime; pairwise tests of both indicators."""
     out = Path(out)
     per = {}
     for t in treatments:
         ci = median_ci(t.hv)
+        # A run without a near-complete plan ranks below every run with one.
+        nc = np.where(np.isnan(t.near_complete), np.inf, t.near_complete)
         per[t.name] = {
             "planner": t.planner,
             "params": t.params,
@@ -166,16 +176,19 @@ def summarize(
             "hv_median": _r(ci.median),
             "hv_ci": [_r(ci.low), _r(ci.high)],
             "hv_ci_method": ci.method,
+            "near_complete_energy": [_r(v) for v in t.near_complete],
+            "near_complete_energy_median": _r(float(np.median(nc))),
+            "near_complete_energy_min": _r(float(np.min(nc))),
+            "near_complete_runs": int(np.isfinite(nc).sum()),
             "evaluations_median": _r(float(np.median([r.evaluations for r in t.runs])), 1),
             "runtime_median": _r(float(np.median([r.runtime_s for r in t.runs])), 3),
             "front_size_median": _r(float(np.median([int(r.nondominated.sum()) for r in t.runs])), 1),
             "runs": [os.path.relpath(r.path, out) for r in t.runs],
         }
-    pairs = pairwise_tests({t.name: t.hv for t in treatments})
-    for p in pairs:
-        for k in ("u", "p_value", "a12", "median_diff"):
-            p[k] = _r(p[k], 8)
-        p["median_diff_ci"] = [_r(v, 8) for v in p["median_diff_ci"]]
+    pairs = _rounded(pairwise_tests({t.name: t.hv for t in treatments}))
+    # Energies are compared only between treatments where every run has a near-complete plan.
+    complete = {t.name: t.near_complete for t in treatments if np.isfinite(t.near_complete).all()}
+    nc_pairs = _rounded(pairwise_tests(complete))
     structure = meta.get("structure") or {}
     return {
         "format": SUMMARY_FORMAT,
@@ -187,9 +200,19 @@ def summarize(
         "confidence": 0.95,
         "treatments": per,
         "pairwise": pairs,
+        "near_complete_score": NEAR_COMPLETE_SCORE,
+        "near_complete_pairwise": nc_pairs,
         "compare": None if compare is None else {"a": compare[0], "b": compare[1]},
         "published": _published(structure.get("name"), ref, treatments),
     }
+
+
+def _rounded(pairs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    for p in pairs:
+        for k in ("u", "p_value", "a12", "median_diff"):
+            p[k] = _r(p[k], 8)
+        p["median_diff_ci"] = [_r(v, 8) for v in p["median_diff_ci"]]
+    return pairs
 
 
 def _published(name: str | None, ref: np.ndarray, treatments: list[TreatmentData]) -> dict[str, Any] | None:
@@ -450,6 +473,33 @@ def _table(header: list[str], rows: list[list[Any]], classes: list[list[str]] | 
     return "\n".join(out) + "</table>"
 
 
+def _pairwise_table(pairs: list[dict[str, Any]], a12_label: str, note: str) -> str:
+    """Mann-Whitney p, A12 and the median difference with its CI, one row per pair."""
+    rows, classes = [], []
+    for p in pairs:
+        pv = p["p_value"]
+        rows.append(
+            [
+                p["a"],
+                p["b"],
+                _or_na(pv),
+                _or_na(p["a12"]),
+                p["magnitude"],
+                _or_na(p["median_diff"]),
+                _interval(p["median_diff_ci"]),
+            ]
+        )
+        classes.append(["", "", "sig" if pv is not None and pv < 0.05 else "", "", "", "", ""])
+    header = ["A", "B", "Mann-Whitney p (two-sided)", a12_label, "effect", "median A - B", "95% CI"]
+    return _table(header, rows, classes) + (
+        f"<p class='note'>Bold: p &lt; 0.05, uncorrected for multiple comparisons. {html.escape(note)}</p>"
+    )
+
+
+def _or_na(v: Any) -> Any:
+    return "n/a" if v is None else v
+
+
 def _interval(ci) -> str:
     lo, hi = ci
     return "n/a" if lo is None or hi is None else f"[{lo:.4g}, {hi:.4g}]"
@@ -479,6 +529,9 @@ def render_html(summary: dict[str, Any], figs: list[tuple[str, str, Any]]) -> st
                 t["n_runs"],
                 t["hv_median"],
                 _interval((lo, hi)),
+                _or_na(t["near_complete_energy_median"]),
+                _or_na(t["near_complete_energy_min"]),
+                f"{t['near_complete_runs']}/{t['n_runs']}",
                 t["evaluations_median"],
                 t["runtime_median"],
                 t["front_size_median"],
@@ -491,6 +544,9 @@ def render_html(summary: dict[str, Any], figs: list[tuple[str, str, Any]]) -> st
                 "runs",
                 "HV median",
                 "95% CI (bootstrap)",
+                f"near-complete energy (median; score <= {s['near_complete_score']})",
+                "near-complete energy (min)",
+                "runs with one",
                 "evaluations (median)",
                 "runtime s (median)",
                 "front size (median)",
@@ -500,27 +556,16 @@ def render_html(summary: dict[str, Any], figs: list[tuple[str, str, Any]]) -> st
     )
     if s["pairwise"]:
         parts.append("<h2>Pairwise tests (final hypervolume)</h2>")
-        rows, classes = [], []
-        for p in s["pairwise"]:
-            pv = p["p_value"]
-            rows.append(
-                [
-                    p["a"],
-                    p["b"],
-                    pv if pv is not None else "n/a",
-                    p["a12"] if p["a12"] is not None else "n/a",
-                    p["magnitude"],
-                    p["median_diff"] if p["median_diff"] is not None else "n/a",
-                    _interval(p["median_diff_ci"]),
-                ]
-            )
-            sig = "sig" if pv is not None and pv < 0.05 else ""
-            classes.append(["", "", sig, "", "", "", ""])
-        header = ["A", "B", "Mann-Whitney p (two-sided)", "A12 = P(HV_A > HV_B)", "effect"]
-        parts.append(_table([*header, "median A - B", "95% CI"], rows, classes))
+        parts.append(_pairwise_table(s["pairwise"], "A12 = P(HV_A > HV_B)", "A12 above 0.5 favours A."))
+    if s["near_complete_pairwise"]:
+        parts.append("<h2>Pairwise tests (near-complete energy)</h2>")
         parts.append(
-            "<p class='note'>Bold: p &lt; 0.05, uncorrected for multiple comparisons. "
-            "A12 above 0.5 favours A.</p>"
+            _pairwise_table(
+                s["near_complete_pairwise"],
+                "A12 = P(E_A > E_B)",
+                "A12 below 0.5 favours A (lower energy). Only treatments where every run has a "
+                "near-complete plan.",
+            )
         )
     pub = s.get("published")
     if pub:

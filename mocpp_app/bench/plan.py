@@ -39,7 +39,12 @@ def register(bsub) -> None:
 
 
 def run(args) -> int:
-    from mocpp_app.analysis.hypervolume import hypervolume, reference_point
+    from mocpp_app.analysis.hypervolume import (
+        NEAR_COMPLETE_SCORE,
+        hypervolume,
+        near_complete_energy,
+        reference_point,
+    )
     from mocpp_app.bench._host import cpu_share_line, cpu_times
     from mocpp_app.commands.progress import PlanProgressBar
     from mocpp_app.planners.base import Termination
@@ -73,11 +78,7 @@ def run(args) -> int:
         if args.out:
             write_json_atomic(args.out, doc)
     used = doc["planner"]["params"]
-    obj = result.objectives()
-    complete = obj[obj[:, 0] <= 0.005]
-    best = float(complete[:, 1].min()) if len(complete) else float("nan")
-    circ_complete = circ[circ[:, 0] <= 0.005]
-    best_circ = float(circ_complete[:, 1].min()) if len(circ_complete) else float("nan")
+    best, best_circ = near_complete_energy(result.objectives()), near_complete_energy(circ)
     lines = [
         f"structure {problem.structure.name} grid {problem.grid.count}",
         f"model resolution {problem.settings.resolution} engine {problem.visibility.engine_name}",
@@ -99,7 +100,7 @@ def run(args) -> int:
         f"hypervolume {doc['hypervolume']:.4f}",
         f"circling_hypervolume {hv_circ:.4f}",
         f"hypervolume_ratio {doc['hypervolume'] / hv_circ if hv_circ else float('nan'):.4f}",
-        f"best_energy_coverage_score_le_0.005 {best:.2f} (circling {best_circ:.2f})",
+        f"best_energy_coverage_score_le_{NEAR_COMPLETE_SCORE} {best:.2f} (circling {best_circ:.2f})",
     ]
     sys.stdout.write("\n".join(lines) + "\n")
     return 0
