@@ -322,6 +322,7 @@ def test_cli_experiment_and_report_with_real_planners(tmp_path: Path) -> None:
     assert "4/4 runs" in first.stderr and "2 run(s) made" not in first.stdout
     rep = mocpp("report", str(out))
     assert rep.returncode == 0, rep.stderr
+    assert rep.stdout.count("near-complete energy median") == 2  # one line per treatment
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["treatments"]) == {"circling", "nsga2"}
     keys = {"n_runs", "hv_median", "hv_ci", "evaluations_median", "runtime_median"}

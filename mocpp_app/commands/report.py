@@ -36,20 +36,25 @@ def run(args) -> int:
     for name, t in summary["treatments"].items():
         lo, hi = t["hv_ci"]
         ci = f"[{lo:.4g}, {hi:.4g}]" if lo is not None else "[n/a]"
+        med = t["near_complete_energy_median"]
         print(
             f"{name:<{width}}  runs {t['n_runs']:>3}  hv median {t['hv_median']:.4g} {ci}  "
+            f"near-complete energy median {'none' if med is None else f'{med:.4g}'} "
+            f"({t['near_complete_runs']} runs with one)  "
             f"evaluations {t['evaluations_median']:g}  runtime {t['runtime_median']:.1f} s"
         )
-    for p in summary["pairwise"]:
-        pv = "n/a" if p["p_value"] is None else f"{p['p_value']:.3g}"
-        a12 = "n/a" if p["a12"] is None else f"{p['a12']:.3f}"
-        lo, hi = p["median_diff_ci"]
-        diff = (
-            ""
-            if p["median_diff"] is None
-            else f", median difference {p['median_diff']:.4g} [{lo:.4g}, {hi:.4g}]"
-        )
-        print(f"{p['a']} vs {p['b']}: Mann-Whitney p {pv}, A12 {a12} ({p['magnitude']}){diff}")
+    tests = (("hv", summary["pairwise"]), ("near-complete energy", summary["near_complete_pairwise"]))
+    for label, pairs in tests:
+        for p in pairs:
+            pv = "n/a" if p["p_value"] is None else f"{p['p_value']:.3g}"
+            a12 = "n/a" if p["a12"] is None else f"{p['a12']:.3f}"
+            lo, hi = p["median_diff_ci"]
+            diff = (
+                ""
+                if p["median_diff"] is None
+                else f", median difference {p['median_diff']:.4g} [{lo:.4g}, {hi:.4g}]"
+            )
+            print(f"{label} {p['a']} vs {p['b']}: Mann-Whitney p {pv}, A12 {a12} ({p['magnitude']}){diff}")
     note(args, f"wrote {summary['report']} and {args.dir.rstrip('/')}/summary.json")
     for f in summary["figures"]:
         note(args, f"wrote {f}")
