@@ -45,3 +45,34 @@ def test_bench_plan_prints_its_figures(extra, operators, capsys):
     assert float(lines["hypervolume_ratio"].split()[0]) == pytest.approx(
         float(lines["hypervolume"]) / float(lines["circling_hypervolume"]), rel=1e-3
     )
+
+
+def test_record_keeps_one_stamped_section_per_command_line(tmp_path, capsys):
+    from mocpp_app.bench._record import HEADER
+
+    md = tmp_path / "benchmarks.md"
+    base = [
+        "bench",
+        "coverage",
+        "--structure",
+        "sphere",
+        "--resolution",
+        "64",
+        "--quiet",
+        "--record",
+        str(md),
+    ]
+    assert main([*base, "--edges", "2"]) == 0
+    assert main([*base, "--edges", "3"]) == 0
+    assert main([*base, "--edges", "2", "--seed", "1"]) == 0  # replaces nothing: another command line
+    assert main([*base, "--edges", "2"]) == 0  # replaces the first section
+    printed = capsys.readouterr().out
+    text = md.read_text()
+    assert text.startswith(HEADER.splitlines()[0])
+    titles = [line for line in text.splitlines() if line.startswith("## ")]
+    assert titles == sorted(titles) and len(titles) == 3
+    assert "## `mocpp bench coverage --structure sphere --edges 2 --resolution 64`" in titles
+    assert "## `mocpp bench coverage --structure sphere --edges 3 --resolution 64`" in titles
+    assert text.count("commit `") == 3 and "cores" in text
+    # The section holds exactly what the last run of that command printed.
+    assert "edges: 3, frames:" in text and printed.count("edges: 2, frames:") == 3
