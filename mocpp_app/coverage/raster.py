@@ -19,14 +19,21 @@ mesh (both exact up to depth ties):
   triangle's bit directly; no ID buffer and no scan (1.6x faster per frame on the sphere), but it
   draws the geometry twice per side, which costs more than the scan once a frame draws thousands of
   triangles.
+- ``readback`` (OpenGL 3.3 core: macOS, old drivers): the ``single`` pass into an integer colour
+  attachment (16-bit IDs when they fit), then only the pixel rectangle the drawn chunks can reach is
+  read back and numpy marks the IDs found in it. No compute shaders or shader storage; the same
+  passes, so back faces, depth ties and the near/far clip behave exactly as in ``single``.
 
-moderngl holds the GIL: use one engine per process to use several cores.
+`auto` uses ``prepass`` or ``single`` where OpenGL 4.3 exists and ``readback`` otherwise
+(coverage/platform.py decides). moderngl holds the GIL: use one engine per process to use several cores.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from mocpp_app.coverage import platform
+from mocpp_app.coverage.platform import COMPUTE_GL, READBACK_GL
 from mocpp_app.coverage.views import CameraViews
 from mocpp_app.errors import MocppError
 
@@ -102,48 +109,38 @@ void main() {
 # Meshes with at most this many drawn pieces use the depth pre-pass (measured: sphere, 1344 pieces,
 # 7.0 -> 4.4 ms per frame, plan benchmark 99 -> 52 s; ssiv, 25884 pieces, 8.6 -> 10.2 ms with it).
 PREPASS_MAX_PIECES = 8192
-MODES = ("auto", "single", "culled", "prepass")
+MODES = ("auto", "single", "culled", "prepass", "readback")
+# The readback mode's shaders: the single pass's, as GLSL 3.30 (everything they use exists there).
+VERTEX_SHADER_330 = VERTEX_SHADER.replace("#version 430", "#version 330 core")
+ID_FRAGMENT_SHADER_330 = ID_FRAGMENT_SHADER.replace("#version 430", "#version 330 core")
+CULLED_ID_FRAGMENT_SHADER_330 = CULLED_ID_FRAGMENT_SHADER.replace("#version 430", "#version 330 core")
 # Draw passes as (face culled, polygon offset): front faces, then back faces pushed a hair behind so a
 # front face wins a silhouette tie (prepass, culled); every face in one pass (single); or, for closed
 # outward meshes, front faces only (every mode).
 SIDES = (("back", (0.0, 0.0)), ("front", (1.0, 4.0)))
 BOTH_SIDES = ((None, (0.0, 0.0)),)
 FRONT_ONLY = SIDES[:1]
-_renderer: str | None = None  # "" once GL was found missing
 
 
-def create_context():
-    """A headless OpenGL 4.3 context through EGL (Mesa llvmpipe on a CPU, the GPU where there is one)."""
-    import moderngl
-
-    try:
-        return moderngl.create_standalone_context(backend="egl", require=430)
-    except Exception as exc:
-        raise MocppError(f"no OpenGL 4.3 context through EGL ({str(exc).splitlines()[0][:100]})") from None
+def create_context(require: int = COMPUTE_GL):
+    """A headless OpenGL context (EGL on Linux, WGL on Windows, CGL on macOS; the GPU where there is
+    one), at least `require`: 4.3 for the compute modes, 3.3 core for readback."""
+    return platform.create_context(require)
 
 
 def gl_renderer() -> str | None:
     """Name of the GL renderer (e.g. 'llvmpipe (LLVM 15.0.6, 256 bits)' or a GPU's); None without GL."""
-    global _renderer
-    if _renderer is None:
-        try:
-            ctx = create_context()
-        except MocppError:
-            _renderer = ""
-        else:
-            _renderer = ctx.info.get("GL_RENDERER", "unknown")
-            ctx.release()
-    return _renderer or None
+    return platform.probe().renderer or None
 
 
 def gl_available() -> bool:
-    return gl_renderer() is not None
+    """Some raster mode works here (OpenGL 3.3 core or newer)."""
+    return platform.probe().version >= READBACK_GL
 
 
 def software_gl() -> bool:
     """True when GL runs on the CPU (Mesa's llvmpipe/softpipe): then one render thread per process."""
-    name = (gl_renderer() or "").lower()
-    return "llvmpipe" in name or "softpipe" in name
+    return platform.probe().software
 
 
 def perspective(tan_half: float, near: float, far: float) -> np.ndarray:
@@ -190,7 +187,9 @@ class RasterEngine:
 
         if mode not in MODES:
             raise MocppError(f"unknown raster mode {mode!r}; use one of {', '.join(MODES)}")
-        self.ctx = create_context()
+        if mode == "auto" and platform.probe().version < COMPUTE_GL:
+            mode = "readback"  # no compute shaders here (raises below if there is no GL at all)
+        self.ctx = create_context(READBACK_GL if mode == "readback" else COMPUTE_GL)
         self.n_faces = len(faces)
         # Long slivers are drawn as pieces of at most `max_edge`: chunks stay compact (culling works)
         # and huge triangles reaching far outside the frustum are not left to the clipper's precision.
@@ -207,7 +206,7 @@ class RasterEngine:
         if self.cull_back:
             self._passes = FRONT_ONLY
         else:
-            self._passes = BOTH_SIDES if mode == "single" else SIDES
+            self._passes = BOTH_SIDES if mode in ("single", "readback") else SIDES
         ends = np.r_[starts[1:], len(pieces)]
         self.chunk_start, self.chunk_count = starts, ends - starts
         sorted_tri = pieces[order]
@@ -220,7 +219,15 @@ class RasterEngine:
         self.chunk_radius = 0.5 * np.linalg.norm(hi - lo, axis=1)
 
         self._vbo = self.ctx.buffer(sorted_tri.astype("f4").tobytes())
-        if self.mode != "prepass":
+        # Readback: 16-bit IDs (half the bytes to read) while piece IDs + 1 fit, else 32-bit.
+        self._id_dtype = "u2" if self.n_pieces < 0xFFFF else "u4"
+        if self.mode == "readback":
+            self._id = self._program(
+                ID_FRAGMENT_SHADER_330 if self._passes is BOTH_SIDES else CULLED_ID_FRAGMENT_SHADER_330,
+                VERTEX_SHADER_330,
+            )
+            self._seen = np.zeros(self.n_pieces + 1, dtype=bool)  # index 0: background
+        elif self.mode != "prepass":
             both_in_one = self._passes is BOTH_SIDES  # back faces lose ties in the shader
             self._id = self._program(ID_FRAGMENT_SHADER if both_in_one else CULLED_ID_FRAGMENT_SHADER)
             self._mark = self.ctx.compute_shader(MARK_SHADER)
@@ -231,15 +238,15 @@ class RasterEngine:
         self._targets: dict[int, tuple] = {}  # resolution -> (ID texture or None, framebuffer)
         self.frames_rendered = 0
 
-    def _program(self, fragment_shader: str):
-        prog = self.ctx.program(vertex_shader=VERTEX_SHADER, fragment_shader=fragment_shader)
+    def _program(self, fragment_shader: str, vertex_shader: str = VERTEX_SHADER):
+        prog = self.ctx.program(vertex_shader=vertex_shader, fragment_shader=fragment_shader)
         return prog, self.ctx.vertex_array(prog, [(self._vbo, "3f", "in_position")])
 
     def _target(self, n: int):
         if n not in self._targets:
             depth = self.ctx.depth_texture((n, n))
             if self.mode != "prepass":
-                ids = self.ctx.texture((n, n), 1, dtype="u4")
+                ids = self.ctx.texture((n, n), 1, dtype=self._id_dtype if self.mode == "readback" else "u4")
                 fbo = self.ctx.framebuffer(color_attachments=[ids], depth_attachment=depth)
                 self._targets[n] = (ids, fbo)
             else:
@@ -283,6 +290,8 @@ class RasterEngine:
     def _visible(self, views: list[CameraViews]) -> np.ndarray:
         import moderngl
 
+        if self.mode == "readback":
+            return self._visible_readback(views)
         ctx = self.ctx
         self._bits.clear()
         ctx.enable(moderngl.DEPTH_TEST)
@@ -318,6 +327,37 @@ class RasterEngine:
         bits = np.frombuffer(self._bits.read(), dtype="<u4")
         seen = np.unpackbits(bits.view(np.uint8), bitorder="little")[: self.n_pieces].astype(bool)
         return np.unique(self.face_of_piece[seen]).astype(np.uint32)
+
+    def _visible_readback(self, views: list[CameraViews]) -> np.ndarray:
+        """The single pass per frame, then the reachable pixel rectangle read back and its IDs marked
+        in a boolean array (a scatter: no sort, no Python loop over pixels). Measured on ssiv at
+        1024 px: 0.1 ms to read a 340k-pixel rectangle, 0.14 ms to mark it, 2.5 ms to draw."""
+        import moderngl
+
+        seen = self._seen
+        seen[:] = False
+        self.ctx.enable(moderngl.DEPTH_TEST)
+        for group in views:
+            cam = group.camera
+            _, fbo = self._target(cam.resolution)
+            proj = perspective(cam.tan_half_fov, cam.near, cam.far)
+            in_view, rects = self._cull(group)
+            for k in range(len(group)):
+                chunks = np.flatnonzero(in_view[k])
+                self.frames_rendered += 1
+                x0, y0, x1, y1 = (int(c) for c in rects[k])
+                if len(chunks) == 0 or x1 <= x0 or y1 <= y0:
+                    continue
+                mvp = (proj @ look_at(group.eyes[k], group.forward[k], group.up[k])).T.astype("f4").tobytes()
+                fbo.use()
+                fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
+                self._draw(self._id, mvp, self._runs(chunks), self._passes)
+                raw = fbo.read(viewport=(x0, y0, x1 - x0, y1 - y0), components=1, dtype=self._id_dtype)
+                image = np.frombuffer(raw, dtype=self._id_dtype)  # native order, as GL writes
+                # Only where the ID changes along the rows (as the compute scan): 4x fewer stores.
+                seen[image[np.flatnonzero(image[1:] != image[:-1]) + 1]] = True
+                seen[image[0]] = True
+        return np.unique(self.face_of_piece[seen[1:]]).astype(np.uint32)
 
     def _draw(self, program, mvp: bytes, runs, sides) -> None:
         """Draw the chunk runs once per (culled side, polygon offset); side None culls nothing."""
