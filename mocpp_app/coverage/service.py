@@ -5,33 +5,81 @@ Each worker builds its own engine (and GL context) once; the parent cuts the bat
 pieces of similar size (an edge's frames may go to several workers), sends camera poses and gets back
 sorted uint32 ID arrays, which it unites per group. moderngl holds the GIL, so processes are how
 several cores work.
+
+Workers are disposable: one that dies (killed, out of memory) or stops answering is replaced, with
+the whole pool, and the batch's unfinished pieces are rendered again (the same pieces, so the same
+result); after `max_restarts` in one batch the service gives up with `CoverageWorkerError`. A worker
+watches its parent and exits as soon as the parent is gone, whatever killed it, so no worker (and,
+once they are gone, no multiprocessing resource tracker) outlives the program.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import multiprocessing
 import os
 import signal
+import sys
+import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
+import weakref
+from collections.abc import Callable
+from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
 
 from mocpp_app.coverage.engine import CoverageEngine, make_engine
 from mocpp_app.coverage.views import CameraViews, edge_views
+from mocpp_app.errors import MocppError
 from mocpp_app.settings import ModelSettings
 
 ViewGroup = list[CameraViews]  # everything one visible set is the union over
+Piece = list[tuple[int, ViewGroup]]
 _worker: dict = {}
 _EMPTY = np.zeros(0, dtype=np.uint32)
+_EXIT_NO_ENGINE = 3  # a worker's exit code when its engine cannot be made (retrying will not help)
+_WATCH_S = 0.25  # how often a worker checks that its parent is alive
 
 
-def _init_worker(vertices: np.ndarray, faces: np.ndarray, engine_name: str, gl_threads: int) -> None:
-    # Ctrl-C reaches the whole process group: the parent cancels cleanly, workers must not die mid-batch.
+class CoverageWorkerError(MocppError):
+    """The coverage worker processes cannot do the work (they keep dying or the service was closed)."""
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """Exit this worker once its parent is gone: the pool's pipes stay open while any worker holds
+    them, so a worker of a killed parent would otherwise wait for work forever."""
+    while os.getppid() == parent_pid:
+        time.sleep(_WATCH_S)
+    os._exit(1)
+
+
+def _init_worker(
+    vertices: np.ndarray, faces: np.ndarray, engine_name: str, gl_threads: int, parent_pid: int
+) -> None:
+    # Ctrl-C and a closed terminal reach the whole process group: the parent decides (it cancels
+    # cleanly and then closes the pool); workers must not die mid-batch.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    # The parent's stdout carries results (and may be a pipe into `tee`): a worker neither writes
+    # to it nor holds it open; what a worker prints goes to stderr.
+    try:
+        os.dup2(2, 1)
+        null = os.open(os.devnull, os.O_RDONLY)
+        os.dup2(null, 0)
+        os.close(null)
+    except OSError:
+        pass
+    threading.Thread(target=_watch_parent, args=(parent_pid,), name="parent-watch", daemon=True).start()
     # Mesa's llvmpipe reads this when the context is made; GPU drivers ignore it.
     os.environ.setdefault("LP_NUM_THREADS", str(gl_threads))
-    _worker["engine"] = make_engine(engine_name, vertices, faces)
+    try:
+        _worker["engine"] = make_engine(engine_name, vertices, faces)
+    except Exception as exc:  # noqa: BLE001 - one line for the operator, then a code the parent knows
+        print(f"mocpp: coverage worker cannot make its {engine_name} engine: {exc}", file=sys.stderr)
+        sys.stderr.flush()
+        os._exit(_EXIT_NO_ENGINE)
 
 
 def _render(engine: CoverageEngine, groups: list[ViewGroup]) -> tuple[list[np.ndarray], int]:
@@ -83,8 +131,85 @@ def default_workers(engine: str = "auto") -> int:
     return cores
 
 
+def _frames(piece: Piece) -> int:
+    return sum(len(v) for _, group in piece for v in group)
+
+
+def _processes(pool: ProcessPoolExecutor) -> list:
+    """The pool's worker processes (the executor keeps them in `_processes`, None once shut down)."""
+    for _ in range(3):  # the executor's manager thread may change the dict while it is copied
+        try:
+            return list((getattr(pool, "_processes", None) or {}).values())
+        except RuntimeError:
+            continue
+    return []
+
+
+def _stop(pool: ProcessPoolExecutor, procs: list, grace: float, kill: bool = False) -> None:
+    """Shut `pool` down without waiting on it; workers get `grace` seconds to exit, then are killed
+    and reaped (no zombie is left)."""
+    if kill:
+        for p in procs:
+            p.kill()
+    with contextlib.suppress(Exception):  # a broken pool may fail to shut down; the kills below end it
+        pool.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + grace
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+    for p in procs:
+        if p.exitcode is None:
+            p.kill()
+            p.join(2.0)
+
+
+def describe_exit(procs: list) -> str:
+    """Why a pool broke, from its workers' exit codes. When one worker dies the executor terminates
+    the others (SIGTERM), so a code other than that one names the cause."""
+    codes = [(p.pid, p.exitcode) for p in procs if p.exitcode is not None]
+    cause = [c for c in codes if c[1] != -signal.SIGTERM] or codes
+    if not cause:
+        return "a coverage worker died"
+    pid, code = cause[0]
+    if code < 0:
+        try:
+            name = f" ({signal.Signals(-code).name})"
+        except ValueError:
+            name = ""
+        return f"coverage worker {pid} was killed by signal {-code}{name}"
+    return f"coverage worker {pid} exited with code {code}"
+
+
+def _say(message: str) -> None:
+    print(f"mocpp: {message}", file=sys.stderr, flush=True)
+
+
+_LIVE: weakref.WeakSet = weakref.WeakSet()
+
+
+def close_all() -> None:
+    """Close every service's pool (run at exit, before the interpreter joins the pools' threads)."""
+    for service in list(_LIVE):
+        with contextlib.suppress(Exception):  # exiting anyway; the workers also watch their parent
+            service.close()
+
+
+# threading's exit hooks run before the interpreter waits for the executors' manager threads (which
+# wait for running pieces): closing first means a hung worker cannot hold up the exit.
+getattr(threading, "_register_atexit", atexit.register)(close_all)
+
+
 class VisibilityService:
-    """Visible sets; `workers` > 1 uses a spawn-started process pool (made on first use, reused)."""
+    """Visible sets; `workers` > 1 uses a spawn-started process pool (made on first use, reused,
+    replaced when a worker dies or hangs).
+
+    `worker_restarts` counts the pool restarts and `restart_reasons` says why; each restart is
+    reported once through `on_restart` (one line; default: on stderr).
+    """
+
+    max_restarts = 3  # pool restarts allowed within one batch before giving up
+    piece_timeout_s = 120.0  # a piece (and the worker start) that takes longer than this ...
+    frame_timeout_s = 1.0  # ... plus this per frame (1-10 ms normally) is taken for a hung worker
+    close_grace_s = 2.0  # close(): how long workers may take to exit before they are killed
 
     def __init__(
         self,
@@ -94,17 +219,24 @@ class VisibilityService:
         centre: np.ndarray,
         engine: str = "auto",
         workers: int = 1,
+        on_restart: Callable[[str], None] | None = None,
     ) -> None:
         self._mesh = (vertices, faces)
         self.settings = settings
         self.centre = np.asarray(centre, dtype=np.float64)
         self.engine_name = engine
         self.workers = max(1, int(workers))
+        self.on_restart = on_restart or _say
         self._local: CoverageEngine | None = None
         self._pool: ProcessPoolExecutor | None = None
+        self._pool_lock = threading.Lock()
+        self._closes = 0  # bumped by close(): a batch that sees its pool go away then stops
         self.edges_computed = 0
         self.frames_rendered = 0
         self.seconds = 0.0
+        self.worker_restarts = 0
+        self.restart_reasons: list[str] = []
+        _LIVE.add(self)
 
     @property
     def engine(self) -> CoverageEngine:
@@ -128,22 +260,15 @@ class VisibilityService:
         if self.workers == 1:
             out, frames = _render(self.engine, groups)
         else:
-            if self._pool is None:
-                ctx = multiprocessing.get_context("spawn")  # never fork a process holding a GL context
-                threads = max(1, (os.cpu_count() or 1) // self.workers)
-                self._pool = ProcessPoolExecutor(
-                    self.workers, ctx, _init_worker, (*self._mesh, self.engine_name, threads)
-                )
             # Pieces of about 16 frames, a multiple of the worker count (at most 8 per worker): frames
             # differ in cost (an empty view is nearly free), a worker that finishes early takes the
             # next piece, and the last piece a worker waits for is short. Smaller pieces would let
             # the per-piece costs (messages, reading the bitset back) show.
             total = sum(len(v) for g in groups for v in g)
             rounds = min(8, max(1, -(-total // (16 * self.workers))))
-            pieces = rounds * self.workers
             parts: list[list[np.ndarray]] = [[] for _ in groups]
             frames = 0
-            for results, f in self._pool.map(_work, split_frames(groups, pieces)):
+            for results, f in self._run_pieces(split_frames(groups, rounds * self.workers)):
                 for i, ids in results:
                     parts[i].append(ids)
                 frames += f
@@ -155,7 +280,82 @@ class VisibilityService:
         self.seconds += time.perf_counter() - t0
         return out
 
+    # -- the pool --------------------------------------------------------------------------------
+    def _get_pool(self) -> ProcessPoolExecutor:
+        with self._pool_lock:
+            if self._pool is None:
+                ctx = multiprocessing.get_context("spawn")  # never fork a process holding a GL context
+                threads = max(1, (os.cpu_count() or 1) // self.workers)
+                args = (*self._mesh, self.engine_name, threads, os.getpid())
+                self._pool = ProcessPoolExecutor(self.workers, ctx, _init_worker, args)
+            return self._pool
+
+    def _run_pieces(self, pieces: list[Piece]) -> list:
+        """Every piece's result, in order; pieces lost with a dead or hung pool are rendered again
+        in a new one (at most `max_restarts` times in this batch)."""
+        results: list = [None] * len(pieces)
+        closes = self._closes
+        restarts = 0
+        while True:
+            pool = self._get_pool()
+            futures: list[tuple[int, Future]] = []
+            hung = 0.0  # the time limit a piece ran out of
+            limit = 0.0
+            try:
+                for k, piece in enumerate(pieces):
+                    if results[k] is None:
+                        futures.append((k, pool.submit(_work, piece)))
+                for k, fut in futures:
+                    limit = self.piece_timeout_s + self.frame_timeout_s * _frames(pieces[k])
+                    results[k] = fut.result(timeout=limit)
+                return results
+            except (BrokenProcessPool, CancelledError, RuntimeError) as exc:
+                # RuntimeError: a submit to a pool that close() (in another thread) shut down
+                if not isinstance(exc, BrokenProcessPool | CancelledError) and self._closes == closes:
+                    raise
+            except TimeoutError:
+                hung = limit
+            for k, fut in futures:  # keep what finished before the pool went
+                if results[k] is None and fut.done() and not fut.cancelled() and fut.exception() is None:
+                    results[k] = fut.result()
+            if self._closes != closes:
+                raise CoverageWorkerError("the coverage workers were stopped (the run is ending)")
+            reason = self._discard(pool, hung)
+            restarts += 1
+            self.worker_restarts += 1
+            self.restart_reasons.append(reason)
+            lost = sum(r is None for r in results)
+            if reason.endswith(f"exited with code {_EXIT_NO_ENGINE}"):
+                raise CoverageWorkerError(f"{reason}: it could not make its coverage engine (see above)")
+            if restarts > self.max_restarts:
+                raise CoverageWorkerError(
+                    f"{reason}; the coverage workers failed {restarts} times in one batch, giving up "
+                    f"(out of memory? try fewer --workers or a lower --resolution)"
+                )
+            self.on_restart(
+                f"{reason}; restarted the coverage workers, redoing {lost} of {len(pieces)} pieces "
+                f"(restart {restarts} of at most {self.max_restarts} in this batch)"
+            )
+
+    def _discard(self, pool: ProcessPoolExecutor, hung: float) -> str:
+        """Stop a broken pool, or a hung one (`hung`: the time limit a piece ran out of; its workers
+        are killed), and say why it went."""
+        with self._pool_lock:
+            if self._pool is pool:
+                self._pool = None
+        procs = _processes(pool)
+        if hung:
+            alive = ", ".join(str(p.pid) for p in procs if p.exitcode is None)
+            _stop(pool, procs, grace=0.0, kill=True)
+            return f"a coverage worker gave no answer within {hung:.3g} s (killed workers {alive})"
+        _stop(pool, procs, grace=5.0)
+        return describe_exit(procs)
+
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(cancel_futures=True)
-            self._pool = None
+        """Shut the pool down now: idle workers exit at once, busy ones get `close_grace_s` seconds,
+        then are killed. Safe from any thread, at exit and in a signal handler's path (no lock
+        taken); a later call to `visible_sets` starts a new pool."""
+        self._closes += 1
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            _stop(pool, _processes(pool), grace=self.close_grace_s)
