@@ -1,11 +1,22 @@
-"""`mocpp` command line. Each module in mocpp_app/commands/ adds one subcommand (`register`)."""
+"""`mocpp` command line. Each module in mocpp_app/commands/ adds one subcommand (`register`).
+
+Whatever happens, a command ends with one line: bad input and failures print `mocpp: error: ...`
+and exit 2; a signal (SIGINT, SIGTERM, SIGHUP) exits 128 + signum (SIGINT 130, SIGTERM 143,
+SIGHUP 129). A closed terminal or pipe never ends a run: writes to a dead stdout/stderr are dropped.
+Set MOCPP_DEBUG=1 to see the traceback of an unexpected error.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import io
+import os
 import pkgutil
+import signal
 import sys
+from typing import Any, TextIO
 
 from mocpp_app import __version__, commands
 from mocpp_app.errors import MocppError
@@ -15,8 +26,68 @@ class OneLineErrorParser(argparse.ArgumentParser):
     """Usage mistakes end like every other bad input: one line on stderr, exit code 2."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        print(f"mocpp: error: {message} (see '{self.prog} --help')", file=sys.stderr)
+        print(f"mocpp: error: {one_line(message)} (see '{self.prog} --help')", file=sys.stderr)
         raise SystemExit(2)
+
+
+def one_line(message: Any) -> str:
+    """A message as one printable line (newlines and control characters escaped)."""
+    text = " ".join(str(message).split("\n")).strip()
+    return text if text.isprintable() else repr(text)[1:-1]
+
+
+class SafeStream(io.TextIOBase):
+    """stdout/stderr that survive a closed pipe or terminal (EPIPE, EIO): later writes are dropped.
+
+    `mocpp plan ... | head -c1` or a closed terminal must not turn into a BrokenPipeError that loses
+    the run; on the first failure the descriptor is pointed at /dev/null so that the interpreter's
+    final flush is quiet too.
+    """
+
+    def __init__(self, stream: TextIO) -> None:
+        self._stream = stream
+        self.broken = False
+
+    def write(self, text: str) -> int:  # type: ignore[override]
+        if not self.broken:
+            try:
+                self._stream.write(text)
+            except (OSError, ValueError):
+                self._break()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.broken:
+            try:
+                self._stream.flush()
+            except (OSError, ValueError):
+                self._break()
+
+    def _break(self) -> None:
+        self.broken = True
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, self._stream.fileno())
+            os.close(devnull)
+
+    def isatty(self) -> bool:
+        try:
+            return not self.broken and self._stream.isatty()
+        except (OSError, ValueError):
+            return False
+
+    def fileno(self) -> int:
+        return self._stream.fileno()
+
+    def writable(self) -> bool:
+        return True
+
+    @property
+    def encoding(self) -> str:  # type: ignore[override]
+        return getattr(self._stream, "encoding", "utf-8")
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,14 +101,42 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _error(message: Any) -> int:
+    print(f"mocpp: error: {one_line(message)}", file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    from mocpp_app.commands.common import prepare_outputs
+
+    saved = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = SafeStream(sys.stdout), SafeStream(sys.stderr)
     try:
-        return int(args.func(args) or 0)
-    except MocppError as exc:
-        print(f"mocpp: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("mocpp: interrupted", file=sys.stderr)
-        return 130
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        try:
+            with prepare_outputs(args):
+                return int(args.func(args) or 0)
+        except MocppError as exc:
+            return _error(exc)
+        except KeyboardInterrupt as exc:
+            signum = getattr(exc, "signum", signal.SIGINT)
+            print(f"mocpp: interrupted ({signal.Signals(signum).name})", file=sys.stderr)
+            return 128 + signum
+        except RecursionError:
+            return _error("the input is nested too deeply")
+        except MemoryError:
+            return _error("out of memory")
+        except OSError as exc:
+            where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+            return _error(f"{where}{exc.strerror or exc}")
+        except Exception as exc:  # a bug: still one line (the traceback with MOCPP_DEBUG=1)
+            if os.environ.get("MOCPP_DEBUG"):
+                raise
+            first = str(exc).splitlines()[0][:200] if str(exc) else ""
+            return _error(f"unexpected {type(exc).__name__}: {first} (MOCPP_DEBUG=1 shows the traceback)")
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        sys.stdout, sys.stderr = saved

@@ -3,9 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
-import json
+import errno
+import fcntl
+import math
+import os
+import signal
 import sys
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +51,7 @@ def add_settings_options(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--workers",
-        type=int,
+        type=int_at_least(1),
         default=None,
         help="coverage worker processes (default: one per core for embree and for GL on the CPU, each"
         " rendering with one thread; 1 on a GPU)",
@@ -108,18 +115,221 @@ def planner_params_from_args(args: argparse.Namespace, cls: type) -> dict[str, A
 
 
 def emit_json(args: argparse.Namespace, data: Any) -> None:
-    """Print JSON to stdout, or write it (atomically) to --out when given."""
+    """Print JSON to stdout, or write it (atomically) to --out when given; NaN/inf are refused."""
+    from mocpp_app.runs import dumps_finite, write_json_atomic
+
     out = getattr(args, "out", None)
     if out:
-        from mocpp_app.runs import write_json_atomic
-
         write_json_atomic(Path(out), data)
     else:
-        json.dump(data, sys.stdout)
-        sys.stdout.write("\n")
+        text = dumps_finite(data, None, separators=(", ", ": "))
+        sys.stdout.write(text + "\n")
+        with contextlib.suppress(OSError):
+            sys.stdout.flush()
 
 
 def note(args: argparse.Namespace, message: str) -> None:
     """A line of progress or information on stderr, unless --quiet."""
     if not getattr(args, "quiet", False):
         print(message, file=sys.stderr)
+
+
+# -- argparse value types: every number checked finite and in range when parsed ------------------------
+
+
+def finite_float(low: float | None = None, high: float | None = None, low_open: bool = False) -> Callable:
+    """argparse type: a finite float (NaN and inf refused) within [low, high] (or (low, high])."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        if low is not None and (value <= low if low_open else value < low):
+            bound = "above" if low_open else "at least"
+            raise argparse.ArgumentTypeError(f"must be {bound} {low:g}, got {text}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"must be at most {high:g}, got {text}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+def int_at_least(low: int, high: int | None = None) -> Callable:
+    """argparse type: an integer (no "4.5", no "nan") of at least `low` (and at most `high`)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"must be at most {high}, got {value}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+# -- output locations: checked before any work, locked for the whole command ---------------------------
+
+
+def check_output_path(path: str | Path, label: str = "--out", kind: str = "file") -> Path:
+    """Refuse (one-line MocppError) an output location that could not be written at the end.
+
+    kind "file": not a folder or special file, its folder exists or can be made, and is writable.
+    kind "dir": not a file, can be made, writable. Every command with --out/--sessions calls this
+    (through `prepare_outputs`) before it starts.
+    """
+    from mocpp_app.runs import check_output_dir, check_output_file
+
+    return check_output_dir(path, label) if kind == "dir" else check_output_file(path, label)
+
+
+class OutputLock:
+    """An exclusive flock on `<out>.lock` (or `<dir>/.mocpp.lock`) held for the whole command.
+
+    A second mocpp writing the same output refuses at start, naming the pid holding the lock. The
+    lock file holds that pid; it is removed when the lock is released (a stale file left by a killed
+    run holds no lock, so it never blocks).
+    """
+
+    def __init__(self, out: str | Path, kind: str = "file") -> None:
+        out = Path(out)
+        self.path = out / ".mocpp.lock" if kind == "dir" else out.with_name(out.name + ".lock")
+        self.out = out
+        self.fd: int | None = None
+
+    def acquire(self) -> None:
+        from mocpp_app.runs import show_path
+
+        while True:
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as exc:
+                raise MocppError(f"cannot lock {show_path(self.path)} ({exc.strerror or exc})") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                holder = _read_pid(fd)
+                os.close(fd)
+                if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    who = f"pid {holder}" if holder else "another process"
+                    raise MocppError(
+                        f"{show_path(self.out)} is being written by another mocpp run ({who}); "
+                        "wait for it or choose another --out"
+                    ) from None
+                raise MocppError(f"cannot lock {show_path(self.path)} ({exc.strerror or exc})") from None
+            # The file may have been removed by the previous holder between open and flock.
+            try:
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except OSError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self.fd = fd
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        with contextlib.suppress(OSError):
+            if os.stat(self.path).st_ino == os.fstat(self.fd).st_ino:
+                os.unlink(self.path)
+        with contextlib.suppress(OSError):
+            os.close(self.fd)
+        self.fd = None
+
+    def __enter__(self) -> OutputLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.release()
+
+
+def _read_pid(fd: int) -> int | None:
+    try:
+        text = os.pread(fd, 32, 0).decode(errors="replace").strip()
+        return int(text) if text.isdigit() else None
+    except (OSError, ValueError):
+        return None
+
+
+@contextlib.contextmanager
+def prepare_outputs(args: argparse.Namespace) -> Iterator[None]:
+    """Check `--out` and `--sessions` before the command runs and hold `--out`'s lock throughout.
+
+    Commands say what their --out is with `set_defaults(out_kind="dir")` (default "file");
+    `out_lock=False` skips the lock.
+    """
+    out = getattr(args, "out", None)
+    kind = getattr(args, "out_kind", "file")
+    sessions = getattr(args, "sessions", None)
+    if out is not None:
+        check_output_path(out, "--out", kind)
+    if sessions is not None:
+        check_output_path(sessions, "--sessions", "dir")
+    if out is None or not getattr(args, "out_lock", True):
+        yield
+        return
+    with OutputLock(out, kind):
+        yield
+
+
+# -- signals: SIGTERM and SIGHUP are handled like Ctrl-C -----------------------------------------------
+
+CANCEL_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class Interrupted(KeyboardInterrupt):
+    """A signal that ends the command; the exit code is 128 + signum (SIGINT 130)."""
+
+    def __init__(self, signum: int = signal.SIGINT) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class CancelOnSignal:
+    """While active, the first SIGINT/SIGTERM/SIGHUP calls `on_first` (e.g. set a cancel event);
+    a second one raises Interrupted (interrupts for real). Without `on_first` the first signal
+    raises Interrupted, like Ctrl-C does by default. `signum` is the first signal received.
+    """
+
+    def __init__(self, on_first: Callable[[int], None] | None = None) -> None:
+        self.on_first = on_first
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    @property
+    def fired(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + (self.signum or signal.SIGINT)
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        if self.signum is not None or self.on_first is None:
+            self.signum = self.signum or signum
+            raise Interrupted(signum)
+        self.signum = signum
+        self.on_first(signum)
+
+    def __enter__(self) -> CancelOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            for sig in CANCEL_SIGNALS:
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()

@@ -1,22 +1,28 @@
 """`mocpp plan`: a headless planner run; writes a run file and prints a one-line summary.
 
 Every registered planner is offered, and every parameter any planner declares becomes an option.
-`--generations`/`--evaluations` also set the run's Termination. Ctrl-C sets the cancel event: the
-planner stops after the generation in progress and the run file is still written.
+`--generations`/`--evaluations` also set the run's Termination. Ctrl-C, SIGTERM and SIGHUP set the
+cancel event: the planner stops after the generation in progress, the run file is still written
+(with "cancelled": true) and the exit code is 128 + signum (SIGINT 130, SIGTERM 143, SIGHUP 129); a
+second signal interrupts for real. The output is checked and locked before the run starts
+(cli.main / common.prepare_outputs); if the final write still fails the run is kept in
+`<out>.partial`, the session folder or the temp folder, and the error says where.
 """
 
 from __future__ import annotations
 
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
 from mocpp_app.commands.common import (
+    CancelOnSignal,
     add_planner_params,
     add_settings_options,
     add_structure_option,
+    finite_float,
+    int_at_least,
     note,
     planner_params_from_args,
     problem_from_args,
@@ -31,10 +37,17 @@ def register(sub) -> None:
     p = sub.add_parser("plan", help="run a planner headless and write a run file")
     add_structure_option(p)
     p.add_argument("--planner", required=True, choices=sorted(planners), help="which planner to run")
-    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same result; default 0)")
+    p.add_argument(
+        "--seed", type=int_at_least(0), default=0, help="random seed (same seed, same result; default 0)"
+    )
     p.add_argument("--out", default="run.json", help="run file to write (default run.json)")
     p.add_argument("--sessions", metavar="DIR", help="also keep DIR/<id>/run.json updated during the run")
-    p.add_argument("--max-seconds", type=float, default=None, help="stop after this much wall time")
+    p.add_argument(
+        "--max-seconds",
+        type=finite_float(0.0, low_open=True),
+        default=None,
+        help="stop after this much wall time",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     add_settings_options(p)
     add_planner_params(p, planners)
@@ -46,7 +59,7 @@ def _int_option(args, name: str) -> int | None:
     if value is None:
         return None
     try:
-        n = int(value)
+        n = int(str(value).strip())
     except ValueError:
         raise MocppError(f"--{name} must be an integer, got {value!r}") from None
     if n < 0:
@@ -54,36 +67,14 @@ def _int_option(args, name: str) -> int | None:
     return n
 
 
-class _CancelOnInterrupt:
-    """While active, the first Ctrl-C sets the cancel event (a second one interrupts for real)."""
-
-    def __init__(self, cancel: threading.Event, say) -> None:
-        self.cancel, self.say, self._old = cancel, say, None
-        self.fired = False
-
-    def _handler(self, signum, frame) -> None:
-        if self.cancel.is_set():
-            raise KeyboardInterrupt
-        self.cancel.set()
-        self.fired = True
-        self.say("interrupted: finishing the current generation and writing the run file")
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handler)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-
-
 def run(args) -> int:
+    """Run the planner; SIGINT, SIGTERM or SIGHUP finish the generation, write the run file and
+    exit 128 + signum (130, 143, 129); the run file is written (or kept elsewhere) in every case."""
     from mocpp_app.commands.progress import PlanProgressBar
     from mocpp_app.planners import get_planner
     from mocpp_app.planners.base import Termination
     from mocpp_app.planners.runner import execute
-    from mocpp_app.runs import SessionStore, write_json_atomic
+    from mocpp_app.runs import SessionStore, show_path, write_json_with_fallback
 
     cls = get_planner(args.planner)
     params = planner_params_from_args(args, cls)
@@ -101,15 +92,32 @@ def run(args) -> int:
         store = SessionStore(args.sessions)
         session = (store, store.new_id(args.planner))
     out = Path(args.out)
-    with problem_from_args(args) as problem:
+    say = [lambda message: note(args, message)]
+
+    def on_signal(signum: int) -> None:
+        termination.cancel.set()
+        name = signal.Signals(signum).name
+        say[0](f"{name}: finishing the current generation and writing the run file (again to stop now)")
+
+    # Signals are caught from the start: one during the grid build ends the run as soon as it starts.
+    with CancelOnSignal(on_signal) as interrupted, problem_from_args(args) as problem:
         with PlanProgressBar(f"{args.planner} {problem.structure.name}", args.quiet) as bar:
+            say[0] = bar.write
             bar.write(f"grid: {problem.grid.count} candidate waypoints; computing the circling sweeps")
-            with _CancelOnInterrupt(termination.cancel, bar.write) as interrupted:
-                termination.started = time.monotonic()
-                result, run_doc = execute(problem, args.planner, params, args.seed, termination, bar, session)
-        write_json_atomic(out, run_doc)
-    nd = int(sum(p["nondominated"] for p in run_doc["plans"]))
+            termination.started = time.monotonic()
+            result, run_doc = execute(
+                problem, args.planner, params, args.seed, termination, bar, session, warn=bar.write
+            )
+        also = [session[0].root / session[1]] if session else []
+        written, error = write_json_with_fallback(out, run_doc, also)
     where = f" session {session[1]}" if session else ""
+    if error:
+        print(
+            f"mocpp: error: {error}; the run is kept in {show_path(written)}",
+            file=sys.stderr,
+        )
+        return 2
+    nd = int(sum(p["nondominated"] for p in run_doc["plans"]))
     state = " (cancelled)" if result.cancelled else ""
     sys.stdout.write(
         f"{args.planner} on {run_doc['structure']['name']}{state}: "
@@ -118,4 +126,5 @@ def run(args) -> int:
         f"(ref {run_doc['reference_point'][0]:.2f}, {run_doc['reference_point'][1]:.2f}), "
         f"{result.runtime_s:.1f} s -> {out}{where}\n"
     )
-    return 130 if interrupted.fired else 0  # the run file is written either way
+    sys.stdout.flush()
+    return interrupted.exit_code if interrupted.fired else 0  # the run file is written either way

@@ -7,6 +7,7 @@ controls generically; `solve` streams a `Progress` per generation to a callback 
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -35,22 +36,85 @@ class Param:
         return type(self.default)
 
     def parse(self, value: Any) -> Any:
-        """Validate and convert a user value (CLI string, GUI value, JSON)."""
-        try:
-            if self.kind is bool:
-                v = value if isinstance(value, bool) else str(value).lower() in ("1", "true", "yes", "on")
-            elif self.kind is tuple:
-                v = tuple(float(x) for x in (value.split(",") if isinstance(value, str) else value))
-            else:
-                v = self.kind(value)
-        except (TypeError, ValueError):
-            raise MocppError(f"parameter {self.name} must be a {self.kind.__name__}, got {value!r}") from None
+        """Validate and convert a user value (CLI string, GUI value, JSON).
+
+        Numbers must be finite (NaN and inf fail every range check), integers must be whole ("4.5"
+        and 4.5 are refused, not truncated), booleans must say yes or no.
+        """
+        v = self._convert(value)
         if self.choices is not None and v not in self.choices:
-            raise MocppError(f"parameter {self.name} must be one of {self.choices}, got {v!r}")
+            raise MocppError(f"parameter {self.name} must be one of {self.choices}, got {_show(value)}")
         numeric = isinstance(v, int | float) and not isinstance(v, bool)
         if numeric and (self.low is not None and v < self.low or self.high is not None and v > self.high):
             raise MocppError(f"parameter {self.name}={v} is outside [{self.low}, {self.high}]")
         return v
+
+    def _convert(self, value: Any) -> Any:
+        wanted = _KIND_WORDS.get(self.kind, "a " + self.kind.__name__)
+        bad = MocppError(f"parameter {self.name} must be {wanted}, got {_show(value)}")
+        if self.kind is bool:
+            if isinstance(value, bool):
+                return value
+            word = str(value).strip().lower()
+            if word in ("1", "true", "yes", "on"):
+                return True
+            if word in ("0", "false", "no", "off", ""):
+                return False
+            raise bad
+        if self.kind is int:
+            if isinstance(value, bool):
+                raise bad
+            if isinstance(value, float):
+                if not math.isfinite(value) or not value.is_integer():
+                    raise bad
+                return int(value)
+            try:
+                return int(str(value).strip()) if isinstance(value, str) else int(value)
+            except (TypeError, ValueError, OverflowError):
+                raise bad from None
+        if self.kind is float:
+            if isinstance(value, bool):
+                raise bad
+            try:
+                v = float(value.strip() if isinstance(value, str) else value)
+            except (TypeError, ValueError, OverflowError):
+                raise bad from None
+            if not math.isfinite(v):
+                raise bad
+            return v
+        if self.kind is tuple:
+            items = value.split(",") if isinstance(value, str) else value
+            if isinstance(value, str) and not value.strip():
+                return ()
+            try:
+                v = tuple(float(x) for x in items)
+            except (TypeError, ValueError, OverflowError):
+                raise bad from None
+            if not all(math.isfinite(x) for x in v) or any(isinstance(x, bool) for x in items):
+                raise bad
+            return v
+        if self.kind is str:
+            if not isinstance(value, str):
+                raise bad
+            return value
+        try:
+            return self.kind(value)
+        except (TypeError, ValueError):
+            raise bad from None
+
+
+_KIND_WORDS = {
+    bool: "true or false",
+    int: "an integer",
+    float: "a finite number",
+    tuple: "comma-separated finite numbers",
+    str: "a string",
+}
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 @dataclass
@@ -162,6 +226,8 @@ class Planner(ABC):
     params: ClassVar[tuple[Param, ...]] = ()
     # Names of the Progress fields this planner fills in meaningfully (for GUIs and benchmarks).
     progress_properties: ClassVar[tuple[str, ...]] = ("generation", "evaluations", "hypervolume")
+    # Whether the planner builds plans from the candidate grid (an empty grid is refused before a run).
+    needs_grid: ClassVar[bool] = True
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)

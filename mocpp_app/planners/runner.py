@@ -7,9 +7,13 @@ given a session, keeps `sessions/<id>/run.json` rewritten atomically while the r
 
 from __future__ import annotations
 
+import contextlib
+import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
+from mocpp_app.errors import MocppError
 from mocpp_app.planners import get_planner
 from mocpp_app.planners.base import PlannerResult, Progress, ProgressCallback, Termination
 from mocpp_app.runs import SessionStore, now_iso, run_to_dict
@@ -42,6 +46,27 @@ def result_hypervolume(problem, result: PlannerResult) -> tuple[tuple[float, flo
     return ref, hypervolume(obj[result.nondominated()] if len(obj) else obj, ref)
 
 
+def check_problem(cls, problem) -> None:
+    """Refuse, before a run, a problem the planner cannot work on (an empty candidate grid)."""
+    if not getattr(cls, "needs_grid", True):
+        return
+    count = int(problem.grid.count)
+    if count >= 2:
+        return
+    s = problem.settings
+    name = problem.structure.name
+    raise MocppError(
+        f"the candidate grid is empty ({count} point{'s' if count != 1 else ''}): no lattice point of the "
+        f"box padded {s.pad:g} m around {name} is at least {s.buffer:g} m (--buffer) from it; "
+        "lower --buffer, or raise --pad or --volume-scaling"
+    )
+
+
+def _stderr_warning(message: str) -> None:
+    with contextlib.suppress(OSError, ValueError):
+        print(f"mocpp: warning: {message}", file=sys.stderr)
+
+
 def execute(
     problem,
     planner_name: str,
@@ -50,20 +75,37 @@ def execute(
     termination: Termination,
     callback: ProgressCallback | None = None,
     session: tuple[SessionStore, str] | None = None,
+    warn: Callable[[str], None] | None = None,
 ) -> tuple[PlannerResult, dict[str, Any]]:
     """Run a planner to completion (or cancellation); return its result and its run-file dict.
 
     With `session=(store, id)` the session's run.json holds the partial front at most every ~2 s
-    and the complete run at the end (always a valid mocpp-run/1 document).
+    and the complete run at the end (always a valid mocpp-run/1 document). A session write that
+    fails never stops the run: `warn` (default: a line on stderr) is told once, the run goes on,
+    and the run file records the failure under extra.session_error.
+    An empty candidate grid is refused before the run; a finished (not cancelled) run that
+    returns no plan at all is an error (MocppError), not a success.
     """
     from mocpp_app.analysis.hypervolume import reference_point
 
     cls = get_planner(planner_name)
     resolved = cls.resolve_params(params)
+    check_problem(cls, problem)
+    say = warn or _stderr_warning
     created = now_iso()
     ref = reference_point(problem)  # computed before the run, so progress hypervolumes share it
     history: list[Progress] = []
     last_write = [0.0]
+    session_error: list[str] = []
+
+    def save_session(run: dict[str, Any]) -> None:
+        store, sid = session
+        try:
+            store.save(sid, run)
+        except (MocppError, OSError) as exc:
+            if not session_error:
+                session_error.append(str(exc))
+                say(f"session {sid} could not be written ({exc}); the run goes on")
 
     def on_progress(progress: Progress) -> None:
         history.append(progress)
@@ -71,14 +113,21 @@ def execute(
             callback(progress)
         if session is not None and time.monotonic() - last_write[0] >= SESSION_WRITE_INTERVAL_S:
             partial = _partial_result(planner_name, resolved, seed, history)
-            store, sid = session
-            store.save(sid, run_to_dict(problem, partial, ref, progress.hypervolume, created))
+            save_session(run_to_dict(problem, partial, ref, progress.hypervolume, created))
             last_write[0] = time.monotonic()
 
     result = cls().solve(problem, resolved, seed, termination, on_progress)
     ref, hv = result_hypervolume(problem, result)
+    if session_error:
+        result.extra = {**result.extra, "session_error": session_error[0]}
     run = run_to_dict(problem, result, ref, hv, created)
     if session is not None:
-        store, sid = session
-        store.save(sid, run)
+        save_session(run)
+        if session_error:
+            run["extra"] = {**run.get("extra", {}), "session_error": session_error[0]}
+    if not result.plans and not result.cancelled:
+        raise MocppError(
+            f"{planner_name} returned no plan on {problem.structure.name} "
+            f"(grid of {problem.grid.count} candidate waypoints); nothing to write"
+        )
     return result, run

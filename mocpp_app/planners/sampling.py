@@ -505,6 +505,7 @@ class SamplingPlanner(Planner):
         Param("ip_time_limit", 10.0, "seconds per integer program (best walk kept)", 0.5, 3600.0),
     )
     progress_properties = ("generation", "evaluations", "hypervolume", "fraction")
+    needs_grid = False  # samples the padded box itself
 
     def targets(self, problem, params: dict[str, Any]) -> tuple[tuple[float, ...], float | None]:
         """The sorted f values and the reachable estimate (when it was needed for f_max)."""
