@@ -98,15 +98,15 @@ def fix_hint(system: str) -> str:
 def choose_engine(info: GLInfo) -> EngineChoice:
     """The engine `auto` uses for what the GL answered: compute modes from 4.3, readback from 3.3,
     embree below (with the reason and the fix)."""
-    where = f"OpenGL {info.version_str} ({info.renderer or 'unknown renderer'}) through {info.backend}"
+    v = f"OpenGL {info.version_str}"
     if info.version >= COMPUTE_GL:
-        return EngineChoice("raster", f"{where}: compute shaders, frames marked on the GPU")
+        return EngineChoice("raster", f"{v} >= 4.3: compute shaders")
     if info.version >= READBACK_GL:
-        why = "macOS stops at 4.1" if info.system == "darwin" else "no 4.3 context"
-        return EngineChoice("raster:readback", f"{where}: no compute shaders ({why}), ID images read back")
+        why = " (macOS stops at 4.1)" if info.system == "darwin" else ""
+        return EngineChoice("raster:readback", f"{v} < 4.3{why}: no compute shaders, ID images read back")
     if info.version:
         return EngineChoice(
-            "embree", f"{where} is older than 3.3, which the raster engine needs", fix_hint(info.system)
+            "embree", f"{v} ({info.renderer}) < 3.3, which the raster engine needs", fix_hint(info.system)
         )
     why = f"no OpenGL context ({info.error or 'unknown reason'})"
     return EngineChoice("embree", why, fix_hint(info.system))
@@ -138,18 +138,25 @@ def probe_gl(system: str | None = None) -> GLInfo:
     errors: list[str] = []
     best: GLInfo | None = None
     for label, backend in context_backends(system, bool(os.environ.get("DISPLAY"))):
+        failed: dict[str, list[str]] = {}  # error text -> versions that failed with it
         for require in (COMPUTE_GL, READBACK_GL):
             try:
                 ctx = _open(backend, require)
             except Exception as exc:  # moderngl/glcontext raise bare Exceptions
-                errors.append(f"{label} {require // 100}.{require % 100 // 10}: {_first_line(exc)}")
+                failed.setdefault(_first_line(exc), []).append(f"{require // 100}.{require % 100 // 10}")
                 continue
             version, text, renderer = _describe(ctx)
             ctx.release()
-            found = GLInfo(system, label, version, text, renderer, None, "; ".join(errors))
+            why = "; ".join(errors + [f"{label} {'/'.join(v)}: {e}" for e, v in failed.items()])
+            found = GLInfo(system, label, version, text, renderer, None, why)
             if best is None or found.version > best.version:
                 best = found
             break
+        else:
+            errors += [
+                f"{label}: {e}" if len(failed) == 1 else f"{label} {'/'.join(v)}: {e}"
+                for e, v in failed.items()
+            ]
         if best is not None and best.version >= COMPUTE_GL:
             break
     if best is None:
