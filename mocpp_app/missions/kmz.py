@@ -158,8 +158,6 @@ def _document(kind: str, route: Route, georef: Georef, spacing: float, pitch: fl
         _sub(folder, "templateId", 0)
         _sub(folder, "executeHeightMode", "relativeToStartPoint")
         _sub(folder, "waylineId", 0)
-        _sub(folder, "distance", _f(float(route.lengths.sum())))
-        _sub(folder, "duration", _f(opts["time_s"], 1))
         _sub(folder, "autoFlightSpeed", _f(opts["speed"]))
     ids = [0]
     for j in range(len(route.points)):
