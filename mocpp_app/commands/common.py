@@ -28,6 +28,22 @@ def add_structure_option(parser: argparse.ArgumentParser, required: bool = True)
         metavar="S",
         help="bundled structure (sphere, ssiv, manifold) or a mesh file (STL, OBJ, PLY, OFF, GLB/GLTF)",
     )
+    from mocpp_app.geometry.structure import UNITS, UP_AXES
+
+    parser.add_argument(
+        "--units",
+        default="m",
+        choices=list(UNITS),
+        help="the mesh file's length unit, scaled to metres when loaded (default m; CAD files are often mm)",
+    )
+    parser.add_argument(
+        "--up-axis",
+        default="z",
+        choices=list(UP_AXES),
+        metavar="{" + ",".join(UP_AXES) + "}",
+        help="the mesh file's up axis, rotated to +z when loaded (default z; glTF, many CAD and"
+        " photogrammetry meshes are y; write negative ones as --up-axis=-y)",
+    )
 
 
 def add_settings_options(parser: argparse.ArgumentParser) -> None:
@@ -58,28 +74,47 @@ def add_settings_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def settings_from_args(args: argparse.Namespace) -> ModelSettings:
+def settings_from_args(args: argparse.Namespace, base: dict[str, Any] | None = None) -> ModelSettings:
+    """The options given on the command line, over `base` (e.g. a plan file's recorded settings),
+    over the defaults. Unknown or missing keys in `base` are ignored (older or newer files)."""
+    names = {f.name for f in dataclasses.fields(ModelSettings)}
+    start = {k: v for k, v in (base or {}).items() if k in names}
     given = {
         f.name: getattr(args, f"set_{f.name}")
         for f in dataclasses.fields(ModelSettings)
         if getattr(args, f"set_{f.name}", None) is not None
     }
-    return ModelSettings(**given)
+    return ModelSettings(**{**start, **given})
 
 
-def problem_from_args(args: argparse.Namespace, workers: int | None = None):
-    """The InspectionProblem the options describe (bundled name or mesh path, settings, engine)."""
+def given_settings(args: argparse.Namespace) -> list[str]:
+    """The model-setting options given on the command line (their field names)."""
+    return [
+        f.name for f in dataclasses.fields(ModelSettings) if getattr(args, f"set_{f.name}", None) is not None
+    ]
+
+
+def problem_from_args(
+    args: argparse.Namespace, workers: int | None = None, base_settings: dict[str, Any] | None = None
+):
+    """The InspectionProblem the options describe (bundled name or mesh path, settings, engine).
+
+    `base_settings` (a file's recorded settings) fill in what the command line does not give.
+    """
     from mocpp_app.coverage.service import default_workers
     from mocpp_app.geometry.structure import load_structure
     from mocpp_app.problem import InspectionProblem
 
-    structure = load_structure(args.structure)
+    structure = load_structure(
+        args.structure, getattr(args, "units", "m"), getattr(args, "up_axis", "z"), lambda m: note(args, m)
+    )
     if structure.dropped_degenerate:
         note(args, f"dropped {structure.dropped_degenerate} zero-area triangles from {args.structure}")
     n = workers if workers is not None else (args.workers or default_workers(args.engine))
     if n < 1:
         raise MocppError(f"--workers must be at least 1, got {n}")
-    return InspectionProblem(structure, settings_from_args(args), engine=args.engine, workers=n)
+    settings = settings_from_args(args, base_settings)
+    return InspectionProblem(structure, settings, engine=args.engine, workers=n)
 
 
 def add_planner_params(parser: argparse.ArgumentParser, planners: dict[str, type]) -> None:

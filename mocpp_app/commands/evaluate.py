@@ -1,22 +1,98 @@
-"""`mocpp evaluate`: scores of a plan file (or any JSON with "waypoints": [[x, y, z], ...])."""
+"""`mocpp evaluate`: scores of a plan file (or any JSON with "waypoints": [[x, y, z], ...]).
+
+A plan file records its structure (name and sha256) and settings: without --structure the recorded
+structure is used; a --structure whose mesh differs from the recorded sha256 is refused (unless
+--other-structure); the recorded settings are used except where an option is given. The output is
+always finite JSON, or the command refuses.
+"""
 
 from __future__ import annotations
 
-from mocpp_app.commands.common import add_settings_options, add_structure_option, emit_json, problem_from_args
-from mocpp_app.runs import read_json, waypoints_from_json
+import math
+
+import numpy as np
+
+from mocpp_app.commands.common import (
+    add_settings_options,
+    add_structure_option,
+    emit_json,
+    given_settings,
+    note,
+    problem_from_args,
+)
+from mocpp_app.errors import MocppError
+from mocpp_app.runs import (
+    PLAN_FORMAT,
+    RUN_FORMAT,
+    read_json,
+    show_path,
+    validate_plan_file,
+    waypoints_from_json,
+)
 
 
 def register(sub) -> None:
     p = sub.add_parser("evaluate", help="score a plan: coverage score, energy, collisions")
-    add_structure_option(p)
+    add_structure_option(p, required=False)
     p.add_argument("plan", metavar="PLAN.json")
     add_settings_options(p)
+    p.add_argument(
+        "--other-structure",
+        action="store_true",
+        help="score the plan on --structure even though the plan file records another mesh (sha256)",
+    )
+    p.add_argument("--out", help="write the scores to this JSON file (default: print them)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=run)
 
 
+def _recorded(doc: dict, source: str) -> tuple[dict | None, dict | None]:
+    """The plan's recorded structure and settings blocks (validated for plan files)."""
+    if doc.get("format") == RUN_FORMAT:
+        raise MocppError(
+            f"{source}: is a run file; write one of its plans with `mocpp export {source} --plan-id K`"
+        )
+    if doc.get("format") == PLAN_FORMAT:
+        doc = validate_plan_file(doc, source)
+        return doc["structure"], doc["settings"]
+    structure = doc.get("structure") if isinstance(doc.get("structure"), dict) else None
+    settings = doc.get("settings") if isinstance(doc.get("settings"), dict) else None
+    return structure, settings
+
+
 def run(args) -> int:
-    points = waypoints_from_json(read_json(args.plan, "plan file"), args.plan)
-    with problem_from_args(args, workers=1) as problem:
-        emit_json(args, problem.evaluate(points).to_dict())
+    source = show_path(args.plan)
+    doc = read_json(args.plan, "plan file")
+    points = waypoints_from_json(doc, source)
+    structure, settings = _recorded(doc, source)
+    if args.structure is None:
+        name = (structure or {}).get("name")
+        if not isinstance(name, str) or not name:
+            raise MocppError(f"{source}: records no structure; give --structure S")
+        args.structure = name
+        note(args, f"structure {name} (recorded in {source})")
+    overridden = given_settings(args)
+    if settings and overridden:
+        note(
+            args,
+            f"settings recorded in {source}, except --{', --'.join(n.replace('_', '-') for n in overridden)}",
+        )
+    with problem_from_args(args, workers=1, base_settings=settings) as problem:
+        recorded_sha = (structure or {}).get("sha256")
+        if isinstance(recorded_sha, str) and recorded_sha and recorded_sha != problem.structure.sha256:
+            what = f"{structure.get('name', '?')} (sha256 {recorded_sha[:12]}...)"
+            if not args.other_structure:
+                raise MocppError(
+                    f"{source} was planned on {what}, not on {args.structure} (sha256 "
+                    f"{problem.structure.sha256[:12]}...); give --other-structure to score it anyway"
+                )
+            note(args, f"warning: {source} was planned on {what}; scoring it on {args.structure}")
+        with np.errstate(all="ignore"):
+            scores = problem.evaluate(points).to_dict()
+    bad = [k for k, v in scores.items() if isinstance(v, float) and not math.isfinite(v)]
+    if bad:
+        raise MocppError(
+            f"{source}: the plan's {', '.join(bad)} is not a finite number (waypoints too far apart?)"
+        )
+    emit_json(args, scores)
     return 0

@@ -7,9 +7,11 @@ import time
 from pathlib import Path
 
 from mocpp_app.commands.common import (
+    CancelOnSignal,
     add_planner_params,
     add_settings_options,
     add_structure_option,
+    int_at_least,
     note,
     problem_from_args,
 )
@@ -36,7 +38,9 @@ def register(sub) -> None:
         help="comma-separated: planner, planner-seeded or planner[param=value,...] "
         f"(default {DEFAULT_TREATMENTS})",
     )
-    p.add_argument("--runs", type=int, default=20, help="independent runs per treatment (default 20)")
+    p.add_argument(
+        "--runs", type=int_at_least(1, 100000), default=20, help="independent runs per treatment (default 20)"
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="experiment folder (created or resumed)")
     p.add_argument(
         "--set",
@@ -46,7 +50,9 @@ def register(sub) -> None:
         metavar="PLANNER.PARAM=V1,V2",
         help="sweep a parameter: each value makes its own treatment, e.g. moead.neighbourhood=10,20,40",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of run 0; run i uses seed + i (default 0)")
+    p.add_argument(
+        "--seed", type=int_at_least(0), default=0, help="seed of run 0; run i uses seed + i (default 0)"
+    )
     p.add_argument(
         "--dask",
         metavar="ADDRESS",
@@ -61,10 +67,17 @@ def register(sub) -> None:
                 "(default 1: one run at a time, coverage on all cores)"
             )
     add_planner_params(p, load_planners())
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, out_kind="dir")
 
 
 def run(args) -> int:
+    """SIGTERM and SIGHUP end the experiment as Ctrl-C does (exit 128 + signum): finished runs are
+    already on disk and rerunning the same command resumes."""
+    with CancelOnSignal():
+        return _run(args)
+
+
+def _run(args) -> int:
     from mocpp_app.analysis.experiment import (
         Experiment,
         describe_plan,

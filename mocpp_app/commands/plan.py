@@ -105,8 +105,15 @@ def run(args) -> int:
             say[0] = bar.write
             bar.write(f"grid: {problem.grid.count} candidate waypoints; computing the circling sweeps")
             termination.started = time.monotonic()
+
+            def warn(message: str) -> None:  # shown even with --quiet: something was not kept
+                if args.quiet:
+                    print(f"mocpp: warning: {message}", file=sys.stderr)
+                else:
+                    bar.write(f"mocpp: warning: {message}")
+
             result, run_doc = execute(
-                problem, args.planner, params, args.seed, termination, bar, session, warn=bar.write
+                problem, args.planner, params, args.seed, termination, bar, session, warn=warn
             )
         also = [session[0].root / session[1]] if session else []
         written, error = write_json_with_fallback(out, run_doc, also)

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from mocpp_app.commands.common import note
+from pathlib import Path
+
+from mocpp_app.commands.common import check_output_path, note
+from mocpp_app.errors import MocppError
+from mocpp_app.runs import show_path
 
 
 def register(sub) -> None:
@@ -23,15 +27,21 @@ def register(sub) -> None:
     )
     p.add_argument("--no-png", action="store_true", help="skip PNG export even when kaleido is installed")
     p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, out_lock=False)
 
 
 def run(args) -> int:
     from mocpp_app.analysis.experiment import split_list
     from mocpp_app.analysis.report import build_report
 
+    folder = Path(args.dir)
+    if not folder.is_dir():
+        raise MocppError(f"{show_path(folder)}: no such experiment folder")
+    check_output_path(folder / "summary.json", "DIR")  # summary.json is written there, report too
     compare = split_list(args.compare) if args.compare else None
     summary = build_report(args.dir, args.out, compare, pngs=not args.no_png)
+    if not summary["treatments"]:
+        raise MocppError(f"{show_path(folder)}: holds no finished runs to report on")
     width = max(len(n) for n in summary["treatments"])
     for name, t in summary["treatments"].items():
         lo, hi = t["hv_ci"]
