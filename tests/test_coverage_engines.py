@@ -240,3 +240,54 @@ def test_front_faces_only_see_what_both_sides_see_on_closed_meshes(sphere, mode)
             same += areas[np.intersect1d(x, y)].sum()
             differ += areas[np.setxor1d(x, y)].sum()
         assert same > 0 and differ <= 1e-3 * same
+
+
+def _edges_around(structure, n: int, seed: int, settings: ModelSettings) -> list[list[CameraViews]]:
+    """Views of n random edges around and through the structure (near, far, inside the box)."""
+    lo, hi = structure.bounds
+    span = hi - lo
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        a = lo + rng.uniform([-0.6, -0.6, 0.1], [1.6, 1.6, 1.3]) * span
+        b = a + rng.normal(size=3) * min(span.max() * 0.3, 12.0)
+        out.append(edge_views(a, b, settings.cameras(), structure.centre, settings.snapshot_spacing))
+    return out
+
+
+@pytest.mark.parametrize("cull_back", [None, False])
+def test_readback_sees_exactly_what_the_compute_scan_sees(sphere, cull_back):
+    """raster:readback (OpenGL 3.3 core: the ID image read back, marked with numpy) draws the same
+    passes as `single` (compute shader scan), so the sets are identical, on every bundled structure:
+    16-bit IDs on the sphere and the valve, 32-bit on the manifold (399k drawn pieces); with back
+    faces culled and, `cull_back=False`, with both sides in one pass (back faces lose depth ties)."""
+    from mocpp_app.coverage.raster import RasterEngine
+    from mocpp_app.geometry.structure import load_structure
+
+    settings = ModelSettings(resolution=128)
+    for structure in (sphere, load_structure("ssiv"), load_structure("manifold")):
+        readback = RasterEngine(structure.vertices, structure.faces, mode="readback", cull_back=cull_back)
+        single = RasterEngine(structure.vertices, structure.faces, mode="single", cull_back=cull_back)
+        assert readback._id_dtype == ("u2" if readback.n_pieces < 0xFFFF else "u4")
+        seen = 0
+        for views in _edges_around(structure, 4, 7, settings):
+            r = readback.visible(views)
+            assert np.array_equal(r, single.visible(views))
+            seen += len(r)
+        assert seen > 50  # the edges really saw the structure
+        assert readback.frames_rendered == single.frames_rendered
+        readback.close()
+        single.close()
+
+
+def test_readback_agrees_with_the_prepass_mode_on_the_sphere(sphere):
+    """The sphere's own mode (prepass, depth EQUAL) and readback: the same area up to depth ties."""
+    settings = ModelSettings(resolution=128)
+    readback = make_engine("raster:readback", sphere.vertices, sphere.faces)
+    prepass = make_engine("raster:prepass", sphere.vertices, sphere.faces)
+    same = differ = 0.0
+    for views in _edges_around(sphere, 4, 3, settings):
+        x, y = readback.visible(views), prepass.visible(views)
+        same += sphere.face_areas[np.intersect1d(x, y)].sum()
+        differ += sphere.face_areas[np.setxor1d(x, y)].sum()
+    assert same > 0 and differ <= 1e-3 * same
