@@ -1,0 +1,408 @@
+"""Refinement of one plan (a memetic local search, after Moscato): lower its energy without losing
+what it sees.
+
+Waypoints are positions: the grid is where a search starts, not a cage. Each step generates every
+candidate move of the current path at once (drop a waypoint, shortcut a run of waypoints, move a
+waypoint toward the line through its neighbours, cut a corner with two points, 2-opt reversal and
+Or-opt relocation on the open path), prices them all with the energy model in one vectorised pass
+(`energy.path_energies`), and then scores only the cheapest ones, best first, with the real coverage
+engine at the problem's fidelity (`InspectionProblem.evaluate_many`, whose edge memo makes re-checking
+a known edge free and renders new edges in one batch). The first candidate that is cheaper, has no
+more collisions (a new edge inside the safety buffer collides) and a coverage score no worse than the
+starting plan's is accepted. The search stops at a local optimum, on `max_seconds`, on
+`max_evaluations` or when `cancel` is set. No randomness: the same plan and problem give the same
+result for the same evaluation budget (a time limit cuts the search where the machine got to).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mocpp_app.energy import edge_lengths, path_energies, path_energy
+from mocpp_app.errors import MocppError
+
+MOVE_KINDS = ("drop", "shortcut", "shift", "corner", "two_opt", "or_opt")
+MAX_SHORTCUT = 4  # waypoints a shortcut may skip
+SHIFT_STEPS = (0.25, 0.5, 0.75, 1.0)  # fractions of the way toward the straightening target
+CORNER_CUTS = (0.2, 0.35, 0.5)  # corner cut points, as fractions of the shorter adjacent edge
+TWO_OPT_SPAN = 30  # longest reversed run
+OR_OPT_SEGMENT = 3  # longest relocated run
+OR_OPT_SPAN = 15  # farthest relocation, in positions
+POSITION_DECIMALS = 4  # new waypoints are rounded as run files write them (0.1 mm)
+ENERGY_TOL = 1e-9
+SCORE_TOL = 1e-12
+CHUNK_ELEMENTS = 2_000_000  # (paths x waypoints) priced per path_energies call
+
+
+@dataclass(frozen=True)
+class RefineStep:
+    """What refinement reports after each accepted move (for progress bars and the workbench)."""
+
+    moves: int
+    kind: str
+    energy: float
+    coverage_score: float
+    evaluations: int
+    elapsed_s: float
+    fraction: float | None
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """A refined plan, its real scores and those of the plan it started from."""
+
+    waypoints: np.ndarray  # (N, 3)
+    coverage_score: float
+    energy: float
+    collisions: int
+    start_coverage_score: float
+    start_energy: float
+    moves: dict[str, int] = field(default_factory=dict)  # accepted moves per kind
+    evaluations: int = 0  # candidate plans scored by the coverage engine
+    new_edges: int = 0  # edges not in the memo (computed, or found colliding)
+    elapsed_s: float = 0.0
+    stopped: str = "converged"  # converged | seconds | evaluations | cancelled
+
+    @property
+    def objectives(self) -> tuple[float, float]:
+        return (self.coverage_score, self.energy)
+
+    def to_dict(self) -> dict:
+        return {
+            "start": [round(self.start_coverage_score, 6), round(self.start_energy, 6)],
+            "moves": dict(self.moves),
+            "evaluations": self.evaluations,
+            "new_edges": self.new_edges,
+            "elapsed_s": round(self.elapsed_s, 3),
+            "stopped": self.stopped,
+        }
+
+
+# -- candidate moves ---------------------------------------------------------------------------------
+@dataclass
+class Candidates:
+    """Candidate paths of one step: index arrays into `table` (the current points, then new ones)."""
+
+    table: np.ndarray  # (N + K, 3)
+    groups: list[tuple[str, np.ndarray]]  # (kind, (C, m) int indices), equal m within a group
+
+
+def _round(points: np.ndarray) -> np.ndarray:
+    return np.round(points, POSITION_DECIMALS)
+
+
+def candidate_moves(points: np.ndarray, kinds: tuple[str, ...] = MOVE_KINDS) -> Candidates:
+    """Every candidate move of the given kinds on an open path (N, 3), as index arrays (no Python loop
+    over candidates)."""
+    n = len(points)
+    new_points: list[np.ndarray] = []
+    groups: list[tuple[str, np.ndarray]] = []
+    offset = [n]
+
+    def add_points(p: np.ndarray) -> np.ndarray:
+        """Table indices of new points p (K, 3)."""
+        start = offset[0]
+        new_points.append(_round(p))
+        offset[0] += len(p)
+        return np.arange(start, start + len(p))
+
+    # drop one waypoint / shortcut a run of k: delete idx[i:i+k]
+    for k in range(1, MAX_SHORTCUT + 1):
+        if n - k < 2:
+            break
+        starts = np.arange(n - k + 1)
+        j = np.arange(n - k)
+        groups.append(("drop" if k == 1 else "shortcut", j[None] + k * (j[None] >= starts[:, None])))
+
+    if n >= 3:
+        # shift an interior waypoint toward its neighbours' midpoint or its foot on their line
+        i = np.arange(1, n - 1)
+        prev, cur, nxt = points[i - 1], points[i], points[i + 1]
+        d = nxt - prev
+        dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
+        t = np.clip(np.einsum("ij,ij->i", cur - prev, d) / dd, 0.0, 1.0)
+        targets = np.stack([0.5 * (prev + nxt), prev + t[:, None] * d], axis=1)  # (I, 2, 3)
+        steps = np.asarray(SHIFT_STEPS)
+        moved = cur[:, None, None] + steps[None, :, None, None] * (targets[:, None] - cur[:, None, None])
+        owner = np.repeat(i, len(steps) * 2)
+        ids = add_points(moved.reshape(-1, 3))
+        idx = np.repeat(np.arange(n)[None], len(ids), axis=0)
+        idx[np.arange(len(ids)), owner] = ids
+        groups.append(("shift", idx))
+
+        # cut a corner: waypoint i becomes two points on its adjacent edges, turning in two steps
+        u1, u2 = prev - cur, nxt - cur
+        l1, l2 = np.linalg.norm(u1, axis=1), np.linalg.norm(u2, axis=1)
+        short = np.minimum(l1, l2)
+        cuts = np.asarray(CORNER_CUTS)
+        dist = short[:, None] * cuts[None]  # (I, S)
+        a = cur[:, None] + dist[..., None] * (u1 / np.maximum(l1, 1e-12)[:, None])[:, None]
+        b = cur[:, None] + dist[..., None] * (u2 / np.maximum(l2, 1e-12)[:, None])[:, None]
+        ia = add_points(a.reshape(-1, 3))
+        ib = add_points(b.reshape(-1, 3))
+        owner = np.repeat(i, len(cuts))
+        j = np.arange(n + 1)[None]
+        o = owner[:, None]
+        idx = np.where(j < o, j, np.where(j == o, ia[:, None], np.where(j == o + 1, ib[:, None], j - 1)))
+        groups.append(("corner", idx))
+
+    # shorten an end: the first or last waypoint moved along its edge
+    if n >= 2:
+        ends = np.array(
+            [points[0] + s * (points[1] - points[0]) for s in (0.25, 0.5)]
+            + [points[-1] + s * (points[-2] - points[-1]) for s in (0.25, 0.5)]
+        )
+        ids = add_points(ends)
+        idx = np.repeat(np.arange(n)[None], 4, axis=0)
+        idx[:2, 0] = ids[:2]
+        idx[2:, n - 1] = ids[2:]
+        groups.append(("shift", idx))
+
+    # 2-opt on the open path: reverse idx[a:b] (b - a >= 2; a = 0 or b = n reverses an end)
+    pairs = [(a, b) for a in range(n) for b in range(a + 2, min(n, a + TWO_OPT_SPAN) + 1) if b - a < n]
+    if pairs:
+        ab = np.asarray(pairs)
+        j = np.arange(n)[None]
+        lo, hi = ab[:, :1], ab[:, 1:]
+        groups.append(("two_opt", np.where((j >= lo) & (j < hi), lo + hi - 1 - j, j)))
+
+    # Or-opt: move the run idx[i:i+s] (forward or reversed) to gap p of the remaining path
+    for s in range(1, min(OR_OPT_SEGMENT, n - 1) + 1):
+        combos = [
+            (i, p, rev)
+            for i in range(n - s + 1)
+            for p in range(max(0, i - OR_OPT_SPAN), min(n - s, i + OR_OPT_SPAN) + 1)
+            if p != i
+            for rev in ((0, 1) if s > 1 else (0,))
+        ]
+        if not combos:
+            continue
+        c = np.asarray(combos)
+        i, p, rev = c[:, :1], c[:, 1:2], c[:, 2:]
+        j = np.arange(n)[None]
+        q = j - p
+        seg = np.where(rev == 1, i + s - 1 - q, i + q)
+        before, after = j + s * (j >= i), (j - s) + s * (j - s >= i)  # indices into the path without the run
+        idx = np.where(j < p, before, np.where(j < p + s, seg, after))
+        groups.append(("or_opt", idx))
+
+    table = np.concatenate([points, *new_points]) if new_points else points
+    return Candidates(table, [(kind, idx) for kind, idx in groups if kind in kinds])
+
+
+def priced(cands: Candidates, w_trans: float, w_rot: float, min_edge: float, below: float):
+    """(kind, index array) of every candidate whose path energy is below `below`, cheapest first, with
+    its path energy; candidates with an edge shorter than `min_edge` are left out."""
+    kinds, paths, energies = [], [], []
+    for kind, idx in cands.groups:
+        if len(idx) == 0 or idx.shape[1] < 2:
+            continue
+        rows = max(1, CHUNK_ELEMENTS // idx.shape[1])
+        for start in range(0, len(idx), rows):
+            block = idx[start : start + rows]
+            pts = cands.table[block]
+            e = path_energies(pts, w_trans, w_rot)
+            ok = (e < below) & (edge_lengths(pts).min(axis=1) >= min_edge)
+            for r in np.flatnonzero(ok):
+                kinds.append(kind)
+                paths.append(block[r])
+                energies.append(e[r])
+    energies = np.asarray(energies, dtype=float)
+    order = np.argsort(energies, kind="stable")
+    return [kinds[k] for k in order], [paths[k] for k in order], energies[order]
+
+
+# -- the search --------------------------------------------------------------------------------------
+def refine_plan(
+    problem,
+    waypoints,
+    max_seconds: float | None = 60.0,
+    callback: Callable[[RefineStep], None] | None = None,
+    max_evaluations: int | None = None,
+    cancel: threading.Event | None = None,
+    batch: int = 8,
+    min_edge: float = 0.5,
+    kinds: tuple[str, ...] = MOVE_KINDS,
+) -> RefineResult:
+    """Refine one plan (grid IDs or (N, 3) positions) on `problem`; see the module docstring.
+
+    `batch` candidates are scored per engine call (their new edges render together); no new edge is
+    shorter than `min_edge` metres (or than the plan's own shortest edge, if shorter); `kinds` picks
+    the moves tried (MOVE_KINDS)."""
+    unknown = set(kinds) - set(MOVE_KINDS)
+    if unknown or not kinds:
+        raise MocppError(f"refine: moves must be some of {', '.join(MOVE_KINDS)}, got {', '.join(kinds)}")
+    if max_seconds is not None and not (max_seconds >= 0):
+        raise MocppError(f"refine: max_seconds must be >= 0, got {max_seconds}")
+    if max_evaluations is not None and max_evaluations < 0:
+        raise MocppError(f"refine: max_evaluations must be >= 0, got {max_evaluations}")
+    started = time.monotonic()
+    points, _ = problem.positions(waypoints)
+    if len(points) < 2:
+        raise MocppError("refine: a plan needs at least two distinct waypoints")
+    s = problem.settings
+    misses0 = problem.cache.misses
+    first = problem.evaluate(points)
+    cur, cur_ev = points, first
+    cap = first.coverage_score + SCORE_TOL
+    moves = dict.fromkeys(MOVE_KINDS, 0)
+    evaluations, accepted = 0, 0
+    failed: set[bytes] = set()  # candidates (by the stretch they change) that failed
+    since_clear = 0  # moves accepted since `failed` was last emptied
+    stopped = "converged"
+
+    def limit() -> str | None:
+        if cancel is not None and cancel.is_set():
+            return "cancelled"
+        if max_seconds is not None and time.monotonic() - started >= max_seconds:
+            return "seconds"
+        if max_evaluations is not None and evaluations >= max_evaluations:
+            return "evaluations"
+        return None
+
+    def good(ev) -> bool:
+        """No more collisions, coverage score no worse than the start's, cheaper than now."""
+        return (
+            ev.collisions <= cur_ev.collisions
+            and ev.coverage_score <= cap
+            and ev.energy < cur_ev.energy - ENERGY_TOL
+        )
+
+    def fraction() -> float | None:
+        parts = []
+        if max_seconds:
+            parts.append((time.monotonic() - started) / max_seconds)
+        if max_evaluations:
+            parts.append(evaluations / max_evaluations)
+        return min(1.0, max(parts)) if parts else None
+
+    while True:
+        why = limit()
+        if why:
+            stopped = why
+            break
+        short = float(edge_lengths(cur).min())
+        cands = candidate_moves(cur, kinds)
+        base = path_energy(cur, s.w_trans, s.w_rot)
+        floor = min(min_edge, short) * (1 - 1e-9)
+        labels, paths, _ = priced(cands, s.w_trans, s.w_rot, floor, base - ENERGY_TOL)
+        n_better = len(paths)
+        passed: list[tuple[str, tuple[int, int, np.ndarray], object]] = []
+        k = 0
+        while k < n_better and not passed:
+            why = limit()
+            if why:
+                break
+            chunk = []
+            while k < n_better and len(chunk) < batch:
+                pts = cands.table[paths[k]]
+                stretch = _stretch(cur, pts)
+                sig = _signature(cur, stretch)
+                if sig not in failed:
+                    chunk.append((labels[k], pts, stretch, sig))
+                k += 1
+            if not chunk:
+                continue
+            if max_evaluations is not None:
+                chunk = chunk[: max(1, max_evaluations - evaluations)]
+            evs = problem.evaluate_many([c[1] for c in chunk])
+            evaluations += len(chunk)
+            for (kind, _, stretch, sig), ev in zip(chunk, evs):
+                if good(ev):
+                    passed.append((kind, stretch, ev))
+                else:
+                    failed.add(sig)
+        if not passed:
+            why = limit()
+            if why is None and failed and since_clear:
+                failed.clear()  # the plan changed since they failed: give them one more look
+                since_clear = 0
+                continue
+            stopped = why or "converged"
+            break
+        passed.sort(key=lambda c: c[2].energy)
+        chosen = _disjoint(passed)
+        kind, stretch, ev = passed[0]
+        step_kinds, new_path = [kind], _apply(cur, [stretch])
+        if len(chosen) > 1:  # moves far apart, each good alone: try them together (their edges are known)
+            both = _apply(cur, [c[1] for c in chosen])
+            both_ev = problem.evaluate(both)
+            evaluations += 1
+            if good(both_ev) and both_ev.energy < ev.energy - ENERGY_TOL:
+                step_kinds, new_path, ev = [c[0] for c in chosen], both, both_ev
+        cur, cur_ev = new_path, ev
+        since_clear += 1
+        for kind in step_kinds:
+            moves[kind] += 1
+            accepted += 1
+        if callback is not None:
+            elapsed = time.monotonic() - started
+            callback(
+                RefineStep(
+                    accepted,
+                    "+".join(step_kinds),
+                    cur_ev.energy,
+                    cur_ev.coverage_score,
+                    evaluations,
+                    elapsed,
+                    fraction(),
+                )
+            )
+    return RefineResult(
+        waypoints=cur,
+        coverage_score=cur_ev.coverage_score,
+        energy=cur_ev.energy,
+        collisions=cur_ev.collisions,
+        start_coverage_score=first.coverage_score,
+        start_energy=first.energy,
+        moves={k: v for k, v in moves.items() if v},
+        evaluations=evaluations,
+        new_edges=problem.cache.misses - misses0,
+        elapsed_s=time.monotonic() - started,
+        stopped=stopped,
+    )
+
+
+Stretch = tuple[int, int, np.ndarray]
+
+
+def _stretch(cur: np.ndarray, new: np.ndarray) -> Stretch:
+    """Where a candidate path differs from the current one: cur[lo:hi] is replaced by `points`."""
+    m = min(len(cur), len(new))
+    same = np.all(cur[:m] == new[:m], axis=1)
+    pre = m if same.all() else int(np.argmin(same))
+    same_end = np.all(cur[len(cur) - m :][::-1] == new[len(new) - m :][::-1], axis=1)
+    suf = m if same_end.all() else int(np.argmin(same_end))
+    suf = min(suf, m - pre)
+    return pre, len(cur) - suf, new[pre : len(new) - suf]
+
+
+def _signature(cur: np.ndarray, stretch: Stretch) -> bytes:
+    """A candidate by the stretch it changes, with one waypoint of context either side, so one that
+    failed is not scored again (until `failed` is emptied)."""
+    lo, hi, pts = stretch
+    return cur[max(0, lo - 1) : hi + 1].tobytes() + b"|" + pts.tobytes()
+
+
+def _disjoint(passed: list) -> list:
+    """The best candidate and, greedily in the given order, others whose stretches lie at least two
+    waypoints away from every one chosen (so their energy changes do not interact)."""
+    chosen: list = []
+    for c in passed:
+        lo, hi, _ = c[1]
+        if all(hi + 2 <= d[1][0] or d[1][1] + 2 <= lo for d in chosen):
+            chosen.append(c)
+    return chosen
+
+
+def _apply(cur: np.ndarray, stretches: list[Stretch]) -> np.ndarray:
+    """The path with each (disjoint) stretch replaced, from the last one back."""
+    out = cur
+    for lo, hi, pts in sorted(stretches, key=lambda st: -st[0]):
+        out = np.concatenate([out[:lo], pts, out[hi:]])
+    return out
