@@ -1,0 +1,174 @@
+"""Refinement (planners/refine.py, `mocpp refine`): real coverage engine on the sphere at 64 px.
+
+Never a worse coverage score, never a colliding edge, strictly cheaper on a plan with a detour,
+deterministic; the CLI writes a valid run file recording where each refined plan came from.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mocpp_app.cli import main
+from mocpp_app.planners import refine as rf
+from mocpp_app.planners.base import PlannerResult, PlanRecord
+from mocpp_app.planners.circling import level_plans
+from mocpp_app.runs import read_run_file, run_to_dict, write_json_atomic
+
+
+def _all_clear(problem, points: np.ndarray) -> bool:
+    """Every edge farther than the safety buffer from the sphere (the exact-for-segments test)."""
+    return bool(
+        problem.distance.segments_clear(points[:-1], points[1:], problem.settings.safety_buffer).all()
+    )
+
+
+@pytest.fixture(scope="module")
+def detour(sphere_problem):
+    """Six waypoints of a mid-level circling loop with a spike 2 m straight out between the 3rd and 4th."""
+    levels = level_plans(sphere_problem)
+    pts = sphere_problem.grid.points[levels[len(levels) // 2][:6]]
+    radial = pts[3] - sphere_problem.structure.centre
+    radial[2] = 0.0
+    spike = pts[3] + 2.0 * radial / np.linalg.norm(radial)
+    return np.vstack([pts[:3], spike, pts[3:]]), spike
+
+
+def test_candidate_moves_are_valid_paths_and_reorders_are_permutations():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(9, 3)) * 5
+    cands = rf.candidate_moves(points)
+    kinds = {k for k, _ in cands.groups}
+    assert kinds == set(rf.MOVE_KINDS)
+    n = len(points)
+    for kind, idx in cands.groups:
+        assert idx.min() >= 0 and idx.max() < len(cands.table)
+        if kind in ("two_opt", "or_opt"):  # same waypoints, another order, never the same order
+            assert (np.sort(idx, axis=1) == np.arange(n)).all()
+            assert not (idx == np.arange(n)).all(axis=1).any()
+        if kind in ("drop", "shortcut"):  # a strictly increasing subsequence, shorter
+            assert idx.shape[1] < n and (np.diff(idx, axis=1) > 0).all()
+    assert {k for k, _ in rf.candidate_moves(points, ("drop",)).groups} == {"drop"}
+
+
+def test_detour_is_removed_energy_strictly_lower_coverage_no_worse(sphere_problem, detour):
+    plan, spike = detour
+    start = sphere_problem.evaluate(plan)
+    assert start.collisions == 0
+    res = rf.refine_plan(sphere_problem, plan, max_seconds=None, max_evaluations=150)
+    assert res.energy < start.energy - 1.0  # the spike alone costs > 0.4 m of travel and two sharp turns
+    assert res.coverage_score <= start.coverage_score
+    assert not np.any(np.all(np.abs(res.waypoints - spike) < 1e-3, axis=1))  # the spike is gone
+    assert res.collisions == 0 and _all_clear(sphere_problem, res.waypoints)
+    again = sphere_problem.evaluate(res.waypoints)  # what the result says is what the engine says
+    assert (again.coverage_score, again.energy) == pytest.approx((res.coverage_score, res.energy), abs=1e-9)
+    assert res.start_energy == pytest.approx(start.energy)
+
+
+def test_refinement_never_worsens_coverage_nor_adds_a_collision(sphere_problem):
+    rng = random.Random(4)
+    grid = sphere_problem.grid
+    tried = 0
+    while tried < 3:
+        ids = [rng.randrange(grid.count) for _ in range(6)]
+        start = sphere_problem.evaluate(ids)
+        if start.collisions:
+            continue
+        tried += 1
+        res = rf.refine_plan(sphere_problem, ids, max_seconds=None, max_evaluations=60)
+        assert res.coverage_score <= start.coverage_score
+        assert res.energy <= start.energy
+        assert res.collisions == 0 and _all_clear(sphere_problem, res.waypoints)
+        assert np.isfinite(res.waypoints).all()
+        lengths = np.linalg.norm(np.diff(res.waypoints, axis=0), axis=1)
+        assert lengths.min() > 0.0
+
+
+def test_refinement_is_deterministic(sphere_problem, detour):
+    plan, _ = detour
+    a = rf.refine_plan(sphere_problem, plan, max_seconds=None, max_evaluations=40)
+    b = rf.refine_plan(sphere_problem, plan, max_seconds=None, max_evaluations=40)  # edges now memoised
+    assert np.array_equal(a.waypoints, b.waypoints)
+    assert (a.energy, a.coverage_score, a.moves) == (b.energy, b.coverage_score, b.moves)
+    assert a.evaluations == b.evaluations <= 40
+
+
+def test_bad_arguments_are_refused(sphere_problem, detour):
+    with pytest.raises(Exception, match="moves must be some of"):
+        rf.refine_plan(sphere_problem, detour[0], kinds=("teleport",))
+    with pytest.raises(Exception, match="at least two"):
+        rf.refine_plan(sphere_problem, detour[0][:1])
+
+
+@pytest.fixture(scope="module")
+def run_file(sphere_problem, detour, tmp_path_factory):
+    """A mocpp-run/1 file at 64 px: plan 0 the detour (positions), plan 1 a circling level (grid IDs)."""
+    levels = level_plans(sphere_problem)
+    ids = levels[len(levels) // 2]
+    records = []
+    for plan in (detour[0], np.asarray(ids)):
+        ev = sphere_problem.evaluate(plan)
+        pts, pids = sphere_problem.positions(plan)
+        records.append(
+            PlanRecord(
+                pts, None if pids is None else tuple(pids), ev.coverage_score, ev.energy, ev.collisions
+            )
+        )
+    result = PlannerResult("circling", {}, 0, records, [], 2, 0.1)
+    path = tmp_path_factory.mktemp("refine") / "run.json"
+    write_json_atomic(path, run_to_dict(sphere_problem, result, (1.01, 121.0), 0.0))
+    return path
+
+
+def _mocpp(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "mocpp_app", *args], capture_output=True, text=True, timeout=240
+    )
+
+
+def test_cli_writes_a_run_file_with_refined_from(run_file, tmp_path):
+    src = read_run_file(run_file)
+    out = tmp_path / "refined.json"
+    common = ("--max-evaluations", "30", "--engine", "raster", "--workers", "1", "--quiet")
+    proc = _mocpp("refine", str(run_file), "--plan-id", "1", *common, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.count("\n") == 1 and proc.stdout.startswith("refined plan 1 of run.json: energy")
+    doc = read_run_file(out)
+    assert doc["planner"]["name"] == "refine" and doc["planner"]["params"]["plan_ids"] == [1]
+    (plan,) = doc["plans"]
+    assert plan["refined_from"] == 1 and plan["nondominated"]
+    source = src["plans"][1]
+    assert plan["coverage_score"] <= source["coverage_score"] and plan["energy"] <= source["energy"]
+    assert doc["settings"]["resolution"] == 64 and doc["structure"]["sha256"] == src["structure"]["sha256"]
+    json.loads(out.read_text())  # plain JSON
+
+    front = tmp_path / "front.json"
+    proc = _mocpp("refine", str(run_file), "--all-front", *common, "--out", str(front))
+    assert proc.returncode == 0, proc.stderr
+    doc = read_run_file(front)
+    assert sorted(p["refined_from"] for p in doc["plans"]) == sorted(
+        p["id"] for p in src["plans"] if p["nondominated"]
+    )
+
+
+def test_cli_bad_plan_id_or_file_is_one_line(run_file, tmp_path, capsys):
+    out = str(tmp_path / "x.json")
+    assert main(["refine", str(run_file), "--plan-id", "99", "--out", out]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no plan with id 99 (ids 0..1)" in err[0] and err[0].startswith("mocpp: error:")
+
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    assert main(["refine", str(bad), "--plan-id", "0", "--out", out]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mocpp: error:")
+
+    assert main(["refine", str(run_file), "--out", out]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--plan-id" in err[0]
+    assert not (tmp_path / "x.json").exists()
