@@ -167,3 +167,45 @@ def test_runner_writes_valid_session_files_during_and_after_the_run(sphere_probl
     hv = [h["hypervolume"] for h in final["history"]]
     assert np.all(np.diff(hv) >= -1e-9)  # the archive's front never loses hypervolume
     assert final["hypervolume"] == pytest.approx(hv[-1], abs=1e-5)
+
+
+def test_operators_published_is_the_papers_operators_whatever_the_other_params_say(sphere_problem):
+    base = {"generations": 4, "pop_size": 16}
+    plain = Nsga2Planner().solve(sphere_problem, {**base, "mutation": "reference"}, 3, Termination())
+    opted = {"mutation": "smooth", "seed_spirals": True, "refine": True, "operators": "published"}
+    preset = Nsga2Planner().solve(sphere_problem, {**base, **opted}, 3, Termination())
+    assert _signature(preset) == _signature(plain)
+    assert (preset.params["mutation"], preset.params["seed_spirals"], preset.params["refine"]) == (
+        "reference",
+        False,
+        False,
+    )
+    assert "refined" not in preset.extra
+    moead = MoeadPlanner().solve(
+        sphere_problem, {"evaluations": 60, "pop_size": 12, **opted}, 3, Termination()
+    )
+    assert moead.params["mutation"] == "reference" and "refined" not in moead.extra
+
+
+def test_refine_stage_adds_cheaper_copies_of_front_plans_with_no_worse_coverage(sphere_problem):
+    from mocpp_app.analysis.hypervolume import hypervolume
+
+    base = {"generations": 3, "pop_size": 16}
+    plain = Nsga2Planner().solve(sphere_problem, base, 5, Termination())
+    refined = Nsga2Planner().solve(
+        sphere_problem, {**base, "refine": True, "refine_seconds": 6.0, "refine_plans": 2}, 5, Termination()
+    )
+    n = len(plain.plans)
+    assert _signature(refined)[1] == _signature(plain)[1]  # the evolution itself is unchanged
+    info = refined.extra["refined"]
+    assert 1 <= len(info) <= 2 and len(refined.plans) == n + len(info)
+    for item in info:
+        new, src = refined.plans[item["plan"]], refined.plans[item["refined_from"]]
+        assert item["refined_from"] < n and new.waypoint_ids is None
+        assert new.coverage_score <= src.coverage_score and new.energy < src.energy
+        assert new.collisions == 0
+        ev = sphere_problem.evaluate(new.waypoints)
+        assert (ev.coverage_score, ev.energy) == pytest.approx((new.coverage_score, new.energy), abs=1e-9)
+    ref = (1.01, 121.35)
+    front = lambda r: r.objectives()[r.nondominated()]  # noqa: E731
+    assert hypervolume(front(refined), ref) > hypervolume(front(plain), ref)

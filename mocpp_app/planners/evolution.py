@@ -18,6 +18,17 @@ import numpy as np
 from mocpp_app.planners.base import PlannerResult, PlanRecord, Progress, ProgressCallback, Termination
 from mocpp_app.planners.operators import Mutation, random_plan
 
+# `--operators published`: the paper's operators exactly, whatever the other parameters' defaults are.
+OPERATOR_PRESETS = ("declared", "published")
+PUBLISHED = {"mutation": "reference", "seed_spirals": False, "refine": False}
+
+
+def apply_preset(params: dict[str, Any]) -> dict[str, Any]:
+    """The parameters a run uses: with operators=published, PUBLISHED overrides the operator ones."""
+    if params.get("operators") == "published":
+        return {**params, **PUBLISHED}
+    return params
+
 
 def objectives(ev, energy_cap: float | None) -> tuple[float, float]:
     """Selection objectives of an Evaluation; with a cap (the reference code's rule), a plan costing
@@ -187,8 +198,13 @@ class EvolutionRun:
         cancelled: bool,
         extra: dict[str, Any] | None = None,
     ) -> PlannerResult:
-        """The PlannerResult: the final population's scored plans plus the front plans it lost."""
+        """The PlannerResult: the final population's scored plans plus the front plans it lost, and,
+        with the `refine` parameter (and not cancelled), refined copies of the most complete front
+        plans (planners/refine.py)."""
         plans = merge_plans([(g, r) for g, r in population if r is not None], self.archive)
+        refined: list[dict[str, Any]] = []
+        if params.get("refine") and not cancelled and not self.stop.cancel.is_set():
+            plans, refined = refine_front(self.problem, plans, params, self.stop)
         info = {
             "generations": generation,
             "seeded_initial": self.start.n_seeded,
@@ -196,11 +212,39 @@ class EvolutionRun:
             "population": len(population),
             "front_plans_outside_population": len(plans) - len({tuple(g) for g, _ in population}),
             **(extra or {}),
+            **({"refined": refined} if refined else {}),
         }
         elapsed = time.monotonic() - self.started
         return PlannerResult(
             planner, params, seed, plans, self.history, self.evaluations, elapsed, cancelled, info
         )
+
+
+def refine_front(
+    problem, plans: list[PlanRecord], params: dict[str, Any], stop: Termination
+) -> tuple[list[PlanRecord], list[dict[str, Any]]]:
+    """plans plus refined copies of the `refine_plans` front plans with the lowest coverage scores
+    (where evolved plans carry the most detours), `refine_seconds` shared between them; each
+    refined copy is listed with the index of the plan it came from."""
+    from mocpp_app.planners.refine import refine_plan
+
+    obj = np.array([r.objectives for r in plans], dtype=float).reshape(-1, 2)
+    if not len(obj):
+        return plans, []
+    front = np.flatnonzero(np.asarray(moocore.is_nondominated(obj), dtype=bool))
+    front = front[np.lexsort((obj[front, 1], obj[front, 0]))][: int(params["refine_plans"])]
+    budget = float(params["refine_seconds"])
+    started = time.monotonic()
+    out, info = list(plans), []
+    for k, i in enumerate(front):
+        left = (budget - (time.monotonic() - started)) / (len(front) - k)
+        if left <= 0 or stop.cancel.is_set():
+            break
+        res = refine_plan(problem, plans[i].waypoints, max_seconds=left, cancel=stop.cancel)
+        if res.energy < plans[i].energy:
+            out.append(PlanRecord(res.waypoints, None, res.coverage_score, res.energy, res.collisions))
+            info.append({"plan": len(out) - 1, "refined_from": int(i), **res.to_dict()})
+    return out, info
 
 
 def merge_plans(

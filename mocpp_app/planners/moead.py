@@ -207,7 +207,7 @@ class MoeadPlanner(Planner):
         callback: ProgressCallback | None = None,
     ) -> PlannerResult:
         """Evolve until the evaluation budget or `termination` stops it; partial result on cancel."""
-        params = self.resolve_params(params)
+        params = evo.apply_preset(self.resolve_params(params))
         n = int(params["pop_size"])
         stop = evo.limited(termination, evaluations=int(params["evaluations"]))
         rng = random.Random(seed)

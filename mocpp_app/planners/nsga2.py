@@ -40,6 +40,16 @@ COMMON_PARAMS = (
     Param("p_seeded", 0.35, "probability an initial individual is a sweep plan", 0.0, 1.0),
     Param("seed_spirals", False, "add the spiral sweeps to the circling ones in the seed pool"),
     Param("energy_cap", True, "plans costing more than the densest circling plan get coverage 1.0"),
+    Param("refine", False, "at the end, refine the most complete front plans (lower energy, same coverage)"),
+    Param("refine_seconds", 15.0, "wall-time budget of the final refinement", 0.0, 3600.0),
+    Param("refine_plans", 4, "how many front plans (lowest coverage scores first) to refine", 1, 1000),
+    Param(
+        "operators",
+        "declared",
+        "declared: the operators the other parameters say; published: the paper's operators exactly "
+        "(reference mutation, no spiral seeds, no refinement), whatever those say",
+        choices=evo.OPERATOR_PRESETS,
+    ),
 )
 
 
@@ -96,7 +106,7 @@ class Nsga2Planner(Planner):
         callback: ProgressCallback | None = None,
     ) -> PlannerResult:
         """Evolve until the generations param or `termination` stops it; partial result on cancel."""
-        params = self.resolve_params(params)
+        params = evo.apply_preset(self.resolve_params(params))
         n = int(params["pop_size"])
         if n % 4:
             raise MocppError(f"nsga2 needs pop_size a multiple of 4 (selTournamentDCD), got {n}")
