@@ -29,7 +29,8 @@ def _cache_line() -> tuple[str | None, str]:
         return None, "off (MOCPP_CACHE_DIR is empty or off)"
     files = [f for f in folder.rglob("*") if f.is_file()] if folder.is_dir() else []
     size = sum(f.stat().st_size for f in files) / 1e6
-    state = f"{len(files)} files, {size:.1f} MB" if folder.is_dir() else "not created yet"
+    plural = "" if len(files) == 1 else "s"
+    state = f"{len(files)} file{plural}, {size:.1f} MB" if folder.is_dir() else "not created yet"
     return str(folder), f"{folder} (reachable coverage; {state}; MOCPP_CACHE_DIR moves it, off disables it)"
 
 
