@@ -181,6 +181,17 @@ def canvas_pixels(pg) -> np.ndarray:
     return np.asarray(Image.open(BytesIO(png)).convert("RGB"), dtype=np.int16)
 
 
+def test_page_needs_the_token(page, bench):
+    """The printed URL carries the launch token; the bare address is refused (issue 14)."""
+    assert "?token=" in bench.url()
+    other = page.context.new_page()
+    try:
+        response = other.goto(f"http://127.0.0.1:{bench.port}/?token=wrong")
+        assert response.status == 403 and "token" in other.content()
+    finally:
+        other.close()
+
+
 def test_page_renders_canvas(page, bench):
     box = page.locator("canvas").first.bounding_box()
     assert box["width"] > 300 and box["height"] > 300
@@ -236,7 +247,7 @@ def test_click_front_point_renders_plan(page, bench):
         sel = bench.state.selection
         wait(lambda s=sel: bench.scene.rendered_selection == s.seq, timeout=30)
         server_ms = 1000 * (time.perf_counter() - t0)
-        page.get_by_text(f"plan {sel.plan_id} of", exact=False).first.wait_for()
+        page.get_by_text(f"{sel.name} of", exact=False).first.wait_for()
         page_ms = 1000 * (time.perf_counter() - t0)
         latencies.append((server_ms, page_ms, bench.last_selection_ms))
         assert sel.run_key == entry.key and sel.plan["nondominated"]

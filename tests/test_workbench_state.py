@@ -133,7 +133,8 @@ def test_sessions_reopen_in_a_new_server_and_compare(state, tmp_path):
         fig, keys = front_figure(other)
         assert keys == [a.key]
         custom = fig.data[1].customdata
-        assert all(int(c[0]) == 0 and int(c[1]) >= 0 for c in custom)
+        uids = {entry.uid_of(p) for p in entry.front_plans()}
+        assert all(c[0] == a.key and c[1] in uids for c in custom)
     finally:
         other.close()
     with pytest.raises(MocppError):

@@ -2,8 +2,9 @@
 
 viser re-sends a plotly figure whole on every change, so the publisher sends at most once per
 `interval` and only when the state's version changed; the figure holds only fronts, populations
-and the selected point. Every point carries customdata [run index, plan id or -1, coverage,
-energy] so the click bridge can say which plan (or which front point of a running run) was hit.
+and the selected point. Every point carries customdata [run key, plan uid or "", coverage,
+energy] so the click bridge says exactly which plan of which run was hit (a uid names the same plan
+through every front update and in the final run file; "" = no plan known there: pick the nearest).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import plotly.graph_objects as go
@@ -18,28 +20,37 @@ import plotly.graph_objects as go
 from mocpp_app.app.state import RunEntry, WorkbenchState
 
 
-def _customdata(run_index: int, ids: list[int], obj: np.ndarray) -> list[list[float]]:
-    return [[run_index, int(i), round(float(c), 6), round(float(e), 6)] for i, (c, e) in zip(ids, obj)]
+def _customdata(key: str, uids: list[str], obj: np.ndarray) -> list[list[Any]]:
+    return [[key, u, round(float(c), 6), round(float(e), 6)] for u, (c, e) in zip(uids, obj)]
 
 
-def run_traces(run_index: int, entry: RunEntry) -> list[go.Scatter]:
-    """Front (line + markers) and population (faint markers) of one run."""
+def run_traces(entry: RunEntry) -> list[go.Scatter]:
+    """Front (line + markers) and population (faint markers) of one run; points carry their plan's uid."""
     label = f"{entry.planner}{' seeded' if entry.params.get('seeded') else ''} · {entry.key[-6:]}"
     plans = entry.plans()
-    if plans and not entry.active:
+    if entry.active and entry.live:
+        order = sorted(range(len(entry.live)), key=lambda i: entry.live[i].objectives)
+        front = np.array([entry.live[i].objectives for i in order], float).reshape(-1, 2)
+        front_uids = [entry.live_uids[i] for i in order]
+        pop = np.asarray(entry.population, float).reshape(-1, 2)
+        pop_uids = [""] * len(pop)  # population points without plans: a click picks the nearest plan
+    elif plans and not entry.active:
         front_plans = sorted(entry.front_plans(), key=lambda p: (p["coverage_score"], p["energy"]))
         front = np.array([[p["coverage_score"], p["energy"]] for p in front_plans], float).reshape(-1, 2)
-        front_ids = [int(p["id"]) for p in front_plans]
+        front_uids = [entry.uid_of(p) for p in front_plans]
         rest = [p for p in plans if not p.get("nondominated")]
         pop = np.array([[p["coverage_score"], p["energy"]] for p in rest], float).reshape(-1, 2)
-        pop_ids = [int(p["id"]) for p in rest]
+        pop_uids = [entry.uid_of(p) for p in rest]
     else:
         front = np.asarray(entry.front, float).reshape(-1, 2)
         order = np.lexsort((front[:, 1], front[:, 0])) if len(front) else np.zeros(0, int)
         front = front[order]
-        front_ids = [-1] * len(front)
+        front_uids = [""] * len(front)
         pop = np.asarray(entry.population, float).reshape(-1, 2)
-        pop_ids = [-1] * len(pop)
+        pop_uids = [""] * len(pop)
+    for arr in (front, pop):
+        if not np.isfinite(arr).all():
+            raise ValueError("non-finite objectives")
     return [
         go.Scatter(
             x=pop[:, 0].tolist(),  # plain lists: no binary-encoded arrays in the page
@@ -49,7 +60,7 @@ def run_traces(run_index: int, entry: RunEntry) -> list[go.Scatter]:
             legendgroup=entry.key,
             showlegend=False,
             marker={"color": entry.colour, "size": 6, "opacity": 0.3},
-            customdata=_customdata(run_index, pop_ids, pop),
+            customdata=_customdata(entry.key, pop_uids, pop),
             hovertemplate="coverage %{x:.3f}<br>energy %{y:.1f}<extra></extra>",
         ),
         go.Scatter(
@@ -60,20 +71,26 @@ def run_traces(run_index: int, entry: RunEntry) -> list[go.Scatter]:
             legendgroup=entry.key,
             line={"color": entry.colour, "shape": "hv", "width": 1.5},
             marker={"color": entry.colour, "size": 9},
-            customdata=_customdata(run_index, front_ids, front),
+            customdata=_customdata(entry.key, front_uids, front),
             hovertemplate="coverage %{x:.3f}<br>energy %{y:.1f}<extra>click to inspect</extra>",
         ),
     ]
 
 
 def front_figure(state: WorkbenchState) -> tuple[go.Figure, list[str]]:
-    """The chart of every comparable run, and the run keys in customdata order."""
+    """The chart of every comparable run, and the keys of the runs drawn.
+
+    A run whose data cannot be drawn is left out (its error says why), never the whole chart."""
     runs = state.comparable()
     traces: list[go.Scatter] = []
+    keys: list[str] = []
     with state.lock:
-        keys = [e.key for e in runs]
-        for i, entry in enumerate(runs):
-            traces.extend(run_traces(i, entry))
+        for entry in runs:
+            try:
+                traces.extend(run_traces(entry))
+                keys.append(entry.key)
+            except Exception as exc:  # noqa: BLE001 - one bad entry must not freeze the chart
+                entry.error = entry.error or f"not drawn: {type(exc).__name__}: {exc}".splitlines()[0][:200]
         sel = state.selection
         if sel is not None and sel.run_key in keys:
             traces.append(
@@ -100,7 +117,7 @@ def front_figure(state: WorkbenchState) -> tuple[go.Figure, list[str]]:
         xaxis={"title": {"text": "coverage score (0 = complete)"}, "range": [-0.03, 1.03]},
         yaxis={"title": {"text": "energy"}, "rangemode": "tozero"},
         legend={"orientation": "h", "y": -0.25, "font": {"size": 10}},
-        showlegend=bool(runs),
+        showlegend=bool(keys),
         paper_bgcolor="white",
         plot_bgcolor="#f4f5f7",
     )

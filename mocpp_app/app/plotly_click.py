@@ -102,12 +102,13 @@ class PlotlyClickBridge:
         _, _, body = value[len(PREFIX) :].partition(":")
         try:
             payload = json.loads(body)
-        except json.JSONDecodeError:
+        except (ValueError, RecursionError):  # anything a page sends: malformed or absurdly nested
             return
         if not isinstance(payload, dict):
             return
         if "k" in payload:
-            if self._on_key is not None:
-                self._on_key(1 if payload["k"] > 0 else -1)
+            step = payload["k"]
+            if self._on_key is not None and isinstance(step, int | float) and step != 0:
+                self._on_key(1 if step > 0 else -1)
             return
         self._on_click(payload)

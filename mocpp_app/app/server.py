@@ -4,11 +4,23 @@ Every GUI element and scene node is server-level (shared by all browser tabs), s
 second browser sees the same structure, runs and selection. Callbacks never block: they hand work
 to a small executor (grid builds, uploads, plan evaluation, session loading) or to run threads;
 periodic page updates (chart, progress, tables) go through one throttled publisher.
+
+What the server trusts (see access.py and inputs.py): only websockets from its own page (Origin and
+Host checked) carrying the launch token; only values the server offered (checked before viser
+applies them); uploads within the limit (refused at the start message), kept by content hash under
+`<sessions>/meshes/`; session files only after validation (runs.SessionStore.load).
+
+The panel is shared by design: every browser sees and edits the same controls, runs and selection
+(SHARED_NOTE says so on the page). Start uses the values shown when it is pressed, once per press;
+each run keeps and shows its own parameters; Stop stops the one run named on it.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
+import signal
+import sys
 import threading
 import time
 import traceback
@@ -20,12 +32,16 @@ from typing import Any
 import numpy as np
 import plotly.graph_objects as go
 import viser
+from viser import _messages
 
+from mocpp_app.app.access import ConnectionGuard, guarded_server
 from mocpp_app.app.charts import ChartPublisher
 from mocpp_app.app.controls import PlannerControls, SettingsControls
+from mocpp_app.app.inputs import ClientMessageFilter
+from mocpp_app.app.meshstore import MeshStore
 from mocpp_app.app.plotly_click import PlotlyClickBridge
 from mocpp_app.app.scene import SceneView
-from mocpp_app.app.state import Selection, WorkbenchState
+from mocpp_app.app.state import START_GUARD_S, RunEntry, Selection, WorkbenchState
 from mocpp_app.errors import MocppError
 from mocpp_app.geometry.structure import (
     MAX_UPLOAD_BYTES,
@@ -38,6 +54,11 @@ from mocpp_app.runs import SessionStore
 from mocpp_app.settings import ModelSettings
 
 UPLOAD_MIME = ".stl,.obj,.ply,.off,.glb,.gltf"
+SHARED_NOTE = (
+    "<small>Shared panel: every browser on this server sees and edits the same controls, runs and "
+    "selection. Start uses the values shown when it is pressed (once per press); each run keeps its "
+    "own parameters, shown with it; Stop stops only the run named on it.</small>"
+)
 
 
 def _md_escape(text: str) -> str:
@@ -45,7 +66,12 @@ def _md_escape(text: str) -> str:
 
 
 class Workbench:
-    """One running workbench (what `mocpp serve` starts); tests drive it and read its `state`."""
+    """One running workbench (what `mocpp serve` starts); tests drive it and read its `state`.
+
+    `token`: "auto" makes a random per-launch token (in `url()`), None serves without one (the Origin
+    and Host checks stay). `strict_port`: refuse (MocppError) when `port` is taken instead of letting
+    viser bind the next free one.
+    """
 
     def __init__(
         self,
@@ -58,16 +84,36 @@ class Workbench:
         workers: int = 1,
         chart_interval: float = 0.5,
         verbose: bool = True,
+        token: str | None = "auto",
+        max_upload_bytes: int = MAX_UPLOAD_BYTES,
+        strict_port: bool = False,
     ) -> None:
         self.state = WorkbenchState(SessionStore(sessions), settings, engine=engine, workers=workers)
+        self.meshes = MeshStore(sessions, max_upload_bytes)
+        self.max_upload_bytes = int(max_upload_bytes)
         initial = load_structure(structure)  # a bad --structure fails before the server starts
-        self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
+        self.guard = ConnectionGuard(host, ConnectionGuard.new_token() if token == "auto" else token)
+        self.server = guarded_server(host, port, self.guard, verbose=verbose)
         self.host, self.port = host, self.server.get_port()
+        if strict_port and port != 0 and self.port != port:
+            self.server.stop()
+            raise MocppError(
+                f"port {port} on {host} is already in use; choose another with --port (0 = any free port)"
+            )
+        self.filter = ClientMessageFilter(
+            self.server, self.max_upload_bytes, self._on_refused, self._on_upload_refused
+        )
         self.executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="workbench-job")
         self.scene = SceneView(self.server)
-        self._uploaded: dict[str, Structure] = {}
+        self._uploads: dict[str, str] = {}  # structure dropdown label -> sha256 of a kept upload
         self._front_keys: list[str] = []
         self._select_lock = threading.Lock()
+        self._sessions_lock = threading.Lock()
+        self._start_pending = False
+        self._last_start = 0.0
+        self._stop_key: str | None = None
+        self._shown: tuple[str, str] | None = None  # (run key, uid) of the plan the Inspect panel shows
+        self._shown_text = ""
         self.last_selection_ms: float | None = None
         self._build_gui()
         self.state.subscribe(self._on_state)
@@ -77,21 +123,27 @@ class Workbench:
         self._load(initial)
 
     # -- GUI ------------------------------------------------------------------------------------------
+    def _structure_options(self) -> list[str]:
+        return [*bundled_names(), *self._uploads]
+
     def _build_gui(self) -> None:
         gui = self.server.gui
         gui.configure_theme(control_width="large", show_share_button=False)
         gui.add_markdown("**mocpp workbench** — multiobjective coverage path planning")
         self.error_md = gui.add_markdown("", visible=False)
         tabs = gui.add_tab_group()
+        for sha in self.meshes.list():
+            self._uploads[self._upload_label(sha)] = sha
         with tabs.add_tab("Structure"):
             self.structure_dd = gui.add_dropdown(
-                "structure", bundled_names(), initial_value=bundled_names()[0]
+                "structure", self._structure_options(), initial_value=bundled_names()[0]
             )
             self.structure_dd.on_update(self._on_structure_pick)
             self.upload = gui.add_upload_button(
                 "Upload mesh",
                 mime_type=UPLOAD_MIME,
-                hint=f"STL, OBJ, PLY, OFF, GLB/GLTF up to {MAX_UPLOAD_BYTES} bytes",
+                hint=f"STL, OBJ, PLY, OFF, GLB/GLTF up to {self.max_upload_bytes / 2**20:.0f} MiB; "
+                "kept with the sessions so runs on it can be reopened",
             )
             self.upload.on_upload(self._on_upload)
             self.structure_md = gui.add_markdown("loading…")
@@ -110,9 +162,10 @@ class Workbench:
             self.start_btn = gui.add_button("Start", color="green", icon=viser.Icon.PLAYER_PLAY)
             self.start_btn.on_click(self._on_start)
             self.stop_btn = gui.add_button("Stop", color="red", icon=viser.Icon.PLAYER_STOP, disabled=True)
-            self.stop_btn.on_click(lambda _e: self.state.stop_runs())
+            self.stop_btn.on_click(self._on_stop)
             self.progress = gui.add_progress_bar(0.0, animated=False)
             self.run_md = gui.add_markdown("no run yet")
+            gui.add_markdown(SHARED_NOTE)
         with tabs.add_tab("Sessions"):
             self.sessions_dd = gui.add_dropdown("session", ["(none)"], initial_value="(none)")
             refresh = gui.add_button("Refresh list", icon=viser.Icon.REFRESH)
@@ -158,6 +211,26 @@ class Workbench:
         )
         self.error_md.visible = bool(message)
 
+    def _on_refused(self, client_id: int, message: str) -> None:
+        """A value or upload a browser sent was not among what the server offered: say so, once."""
+        self.state.set_error(message)
+
+    def _on_upload_refused(self, client_id: int, component: str, transfer: str) -> None:
+        """Give the refused browser its upload button back and replace its progress notice."""
+        client = self.server.get_clients().get(client_id)
+        if client is None:
+            return
+        conn = client._websock_connection
+        conn.queue_message(
+            _messages.FileTransferPartAck(
+                source_component_uuid=component, transfer_uuid=transfer, transferred_bytes=0, total_bytes=0
+            )
+        )
+        conn.queue_message(_messages.RemoveNotificationMessage(uuid=f"upload-{transfer}"))
+        with self.state.lock:
+            message = self.state.error
+        client.add_notification("Upload refused", message, color="red", auto_close_seconds=10.0)
+
     # -- structure / settings ------------------------------------------------------------------------
     def _load(self, structure: Structure, settings: ModelSettings | None = None) -> None:
         token = self.state.set_structure(structure, settings)
@@ -173,36 +246,53 @@ class Workbench:
             self.state.set_error(f"{type(exc).__name__}: {exc}".splitlines()[0])
         return None
 
+    def _structure_by_label(self, label: str) -> Structure:
+        """A structure the dropdown offered: a bundled name or a kept upload (never a path)."""
+        if label in bundled_names():
+            return load_structure(label)
+        sha = self._uploads.get(label)
+        if sha is None:
+            raise MocppError(f"structure: {label[:40]!r} is not one of the choices offered; ignored")
+        return self.meshes.load(sha)
+
+    def _upload_label(self, sha: str) -> str:
+        return f"upload: {self.meshes.name_of(sha)} · {sha[:8]}"
+
     def _on_structure_pick(self, event: Any) -> None:
         if getattr(event, "client", None) is None:
             return  # set from Python after an upload or a reopened session
-        name = self.structure_dd.value
+        label = self.structure_dd.value
         with self.state.lock:
-            current = self.state.structure.name if self.state.structure else None
-        if name == current:
+            current = self.state.structure
+        if current is not None and label in (current.name, self._label_of(current)):
             return
 
         def job() -> None:
-            structure = self._uploaded.get(name) or load_structure(name)
-            self._load(structure)
+            self._load(self._structure_by_label(label))
 
         self.executor.submit(self._guarded, job)
+
+    def _label_of(self, structure: Structure) -> str:
+        if structure.name in bundled_names() and structure.source != structure.name:
+            return structure.name
+        return next((lab for lab, sha in self._uploads.items() if sha == structure.sha256), structure.name)
 
     def _on_upload(self, event: Any) -> None:
         file = self.upload.value
         name, content = file.name, file.content
+        # viser keeps the last upload as the button's value: drop it, the bytes live on in the job only.
+        self.upload._impl.value = viser.UploadedFile(name="", content=b"")
 
         def job() -> None:
-            try:
-                structure = structure_from_bytes(content, name, name=Path(name).stem, source=f"upload:{name}")
-            except MocppError as exc:
-                self.state.set_error(str(exc))
-                return
-            label = f"upload: {structure.name}"
-            self._uploaded[label] = structure
-            self.structure_dd.options = [*bundled_names(), *self._uploaded]
-            self._load(structure)
+            structure = structure_from_bytes(content, name, name=Path(name).stem, source=f"upload:{name}")
+            sha = self.meshes.keep(content, name, structure.name)
+            if sha != structure.sha256:
+                raise MocppError(f"{name}: the kept copy does not match the upload")
+            label = self._upload_label(sha)
+            self._uploads[label] = sha
+            self.structure_dd.options = self._structure_options()
             self.structure_dd.value = label
+            self._load(structure)
 
         self.executor.submit(self._guarded, job)
 
@@ -230,6 +320,9 @@ class Workbench:
                 self._frame_camera(client, structure)
             with self.state.lock:
                 self.state.selection = None
+            self._shown = None
+            self.export_plan_btn.disabled = True
+            self.inspect_md.content = "click a point of the front (or use the slider / arrow keys)"
             self._show_error("")
             self._update_structure_md()
         elif topic in ("grid", "settings"):
@@ -264,42 +357,96 @@ class Workbench:
         self.structure_md.content = "  \n".join(lines)
 
     # -- runs ------------------------------------------------------------------------------------------
-    def _on_start(self, event: Any) -> None:
+    async def _on_start(self, event: Any) -> None:
+        """Runs in viser's event loop, so two presses are handled one after the other: the first
+        disables Start and snapshots the controls; one arriving while a start is pending or within
+        START_GUARD_S of the last accepted one (a double click) is ignored."""
+        now = time.monotonic()
+        if self._start_pending or now - self._last_start < START_GUARD_S:
+            return
+        self._start_pending = True
+        self._last_start = now
+        self.start_btn.disabled = True
         name = self.planner_dd.value
+        client = getattr(event, "client_id", None)
         try:
             params = self.planner_controls.values(name)
-            entry = self.state.start_run(name, params, int(self.seed_in.value))
-        except MocppError as exc:
-            self._show_error(str(exc))
+            seed = self.seed_in.value
+        except Exception as exc:  # noqa: BLE001 - a planner the controls do not know
+            self._start_pending = False
+            self.start_btn.disabled = False
+            self.state.set_error(f"cannot start: {exc}".splitlines()[0])
             return
-        self._show_error("")
-        self.run_md.content = f"started **{entry.planner}** run `{entry.key}`"
+        await asyncio.get_running_loop().run_in_executor(
+            self.executor, self._start_job, name, params, seed, client
+        )
+
+    def _start_job(self, name: str, params: dict[str, Any], seed: Any, client: int | None) -> None:
+        try:
+            entry = self.state.start_run(name, params, seed, client=client)
+        except MocppError as exc:
+            self.state.set_error(str(exc))
+        else:
+            self.state.set_error("")
+            self.run_md.content = f"started **{entry.planner}** run `{entry.key}`"
+        finally:
+            self._start_pending = False
+            rest = max(0.0, START_GUARD_S - (time.monotonic() - self._last_start))
+            timer = threading.Timer(rest, self._enable_start)
+            timer.daemon = True
+            timer.start()
+
+    def _enable_start(self) -> None:
+        if not self._start_pending:
+            self.start_btn.disabled = False
+
+    def _on_stop(self, event: Any) -> None:
+        """Stop the run named on the button (the run the Run tab shows), no other."""
+        key = self._stop_key
+        if key is not None and self.state.stop_run(key):
+            self.run_md.content = f"stopping `{key}`…"
 
     def _publish(self, fig: go.Figure, keys: list[str]) -> None:
         """Throttled page update: chart, run status, progress, comparison table, slider range."""
         self._front_keys = keys
         self.chart.figure = fig
-        running = self.state.running()
-        latest = running[-1] if running else self.state.latest_run()
-        self.stop_btn.disabled = not running
-        if latest is not None:
-            with self.state.lock:
-                hv, gen, ev = latest.hypervolume, latest.generation, latest.evaluations
-                frac, status, err, elapsed = latest.fraction, latest.status, latest.error, latest.elapsed_s
-                nfront = len(latest.front)
-            self.progress.value = float(100.0 * (frac if frac is not None else (1.0 if not running else 0.0)))
-            self.progress.animated = bool(running)
-            text = (
-                f"**{latest.planner}** `{latest.key}` — {status}  \n"
-                f"generation {gen} · evaluations {ev} · hypervolume {hv:.3f} · front {nfront}"
-                f" · {elapsed:.1f} s"
-            )
-            if err:
-                text += f"  \n<span style='color:#c62828'>{_md_escape(err)}</span>"
-            self.run_md.content = text
+        shown = self.state.shown_run()
+        self._update_run_status(shown)
         self._update_compare()
         self._update_slider()
-        self.export_run_btn.disabled = latest is None
+        self._refresh_inspect_text()
+        self.export_run_btn.disabled = shown is None
+
+    def _update_run_status(self, shown: RunEntry | None) -> None:
+        running = self.state.running()
+        if shown is not None and shown.active:
+            self._stop_key = shown.key
+            label = f"Stop {shown.key[-6:]}"
+        else:
+            self._stop_key, label = None, "Stop"
+        if self.stop_btn.label != label:
+            self.stop_btn.label = label
+        self.stop_btn.disabled = self._stop_key is None
+        if shown is None:
+            return
+        with self.state.lock:
+            hv, gen, ev = shown.hypervolume, shown.generation, shown.evaluations
+            frac, status, err, elapsed = shown.fraction, shown.status, shown.error, shown.elapsed_s
+            nfront, who, params = len(shown.front), shown.started_by, shown.describe()
+        self.progress.value = float(100.0 * (frac if frac is not None else (0.0 if shown.active else 1.0)))
+        self.progress.animated = bool(shown.active)
+        others = len(running) - (1 if shown.active else 0)
+        text = (
+            f"**{shown.planner}** `{shown.key}` — {status}"
+            + (f" (started by browser {who})" if who is not None else "")
+            + f"  \n{_md_escape(params)}  \n"
+            f"generation {gen} · evaluations {ev} · hypervolume {hv:.3f} · front {nfront} · {elapsed:.1f} s"
+        )
+        if others > 0:
+            text += f"  \n{others} other run(s) running (select one of their plans to show and stop it)"
+        if err:
+            text += f"  \n<span style='color:#c62828'>{_md_escape(err)}</span>"
+        self.run_md.content = text
 
     def _update_compare(self) -> None:
         rows, ref = self.state.comparison_rows()
@@ -313,7 +460,8 @@ class Workbench:
         for r in rows:
             seeded = " seeded" if r["seeded"] else ""
             lines.append(
-                f"| <span style='color:{r['colour']}'>●</span> `{r['key'][-6:]}` | {r['planner']}{seeded} "
+                f"| <span style='color:{r['colour']}'>●</span> `{r['key'][-6:]}` "
+                f"| {_md_escape(r['planner'])}{seeded} "
                 f"| {r['status']} | {r['hypervolume']:.3f} | {r['evaluations']} | {r['runtime_s']:.1f} "
                 f"| {r['front']} |"
             )
@@ -321,21 +469,14 @@ class Workbench:
         self.compare_md.content = "\n".join(lines)
 
     def _update_slider(self) -> None:
+        entry, uids = self.state.front_uids()
         with self.state.lock:
             sel = self.state.selection
-            entry = self.state.runs.get(sel.run_key) if sel else self.state.latest_run()
-            live = entry.live if entry is not None and entry.active else ()
-            if live:
-                ids = sorted(range(len(live)), key=lambda i: live[i].objectives[::-1])
-            else:
-                ids = [int(p["id"]) for p in (entry.front_plans() if entry else [])]
-            if sel is not None and sel.live != bool(live):
-                ids = []  # the selection is from the other list (run just finished / still running)
-        n = max(len(ids), 2)
+        n = max(len(uids), 2)
         if self.step_slider.max != n - 1:
             self.step_slider.max = n - 1
-        if sel is not None and sel.plan_id in ids and entry is not None and sel.run_key == entry.key:
-            idx = ids.index(sel.plan_id)
+        if sel is not None and entry is not None and sel.run_key == entry.key and sel.uid in uids:
+            idx = uids.index(sel.uid)
             if self.step_slider.value != idx:
                 self.step_slider.value = idx
 
@@ -345,15 +486,24 @@ class Workbench:
         data = payload.get("d")
         if not isinstance(data, list) or len(data) < 4:
             return
-        run_index, plan_id, cov, energy = int(data[0]), int(data[1]), float(data[2]), float(data[3])
-        keys = self._front_keys
-        if not 0 <= run_index < len(keys):
+        key, uid, cov, energy = data[:4]
+        if (
+            not isinstance(key, str)
+            or key not in self._front_keys
+            or not isinstance(uid, str)
+            or len(uid) > 64
+        ):
             return
-        key = keys[run_index]
-        if plan_id >= 0:
-            self._submit_select(lambda: self.state.select(key, plan_id), t0)
+        try:
+            point = (float(cov), float(energy))
+        except (TypeError, ValueError):
+            return
+        if not all(np.isfinite(point)):
+            return
+        if uid:
+            self._submit_select(lambda: self.state.select_uid(key, uid, point), t0)
         else:
-            self._submit_select(lambda: self.state.select_objectives(key, (cov, energy)), t0)
+            self._submit_select(lambda: self.state.select_objectives(key, point), t0)
 
     def _on_arrow_key(self, step: int) -> None:
         self._submit_select(lambda: self.state.step(step))
@@ -376,7 +526,7 @@ class Workbench:
             return
         if sel is None:
             return
-        self.inspect_md.content = f"plan {sel.plan_id} of `{sel.run_key}`: evaluating…"
+        self.inspect_md.content = f"{sel.name} of `{sel.run_key}`: evaluating…"
         try:
             self.state.evaluate_selection(sel)
         except Exception as exc:  # noqa: BLE001
@@ -397,19 +547,34 @@ class Workbench:
             self.scene.show_plan(points, yaw, sel.covered, sel.edge_collides, 0.6 * spacing, sel.seq)
             with self.state.lock:
                 sel.rendered = True
+                self._shown = (sel.run_key, sel.uid)
             self.last_selection_ms = 1000.0 * (time.perf_counter() - t0)
-            self.inspect_md.content = self._inspect_text(sel)
+            self._refresh_inspect_text(force=True)
             self.export_plan_btn.disabled = False
             self.state._bump()
 
+    def _refresh_inspect_text(self, force: bool = False) -> None:
+        """Re-say the shown plan when its name changed (its run ended: it got its id, or is gone)."""
+        with self.state.lock:
+            sel = self.state.selection
+            if sel is None or not sel.rendered or self._shown != (sel.run_key, sel.uid):
+                return
+            text = self._inspect_text(sel)
+        if force or text != self._shown_text:
+            self._shown_text = text
+            self.inspect_md.content = text
+
     def _inspect_text(self, sel: Selection) -> str:
         p = sel.plan
+        where = " (live front)" if sel.live else (" (on the front)" if p.get("nondominated") else "")
         lines = [
-            f"**plan {sel.plan_id}** of `{sel.run_key}`{' (on the front)' if p.get('nondominated') else ''}",
+            f"**{sel.name}** of `{sel.run_key}`{where}",
             f"coverage score **{p['coverage_score']:.4f}** (covered {100 * (1 - p['coverage_score']):.1f} %)"
             f" · energy **{p['energy']:.2f}** · collisions {p['collisions']}"
             f" · {len(p['waypoints'])} waypoints",
         ]
+        if sel.live:
+            lines.append("ids are given when the run ends; this plan keeps its #tag through every update")
         if sel.evaluation is not None:
             ev = sel.evaluation
             lines.append(
@@ -417,7 +582,7 @@ class Workbench:
                 f"covered {ev['covered_area']:.1f} of {ev['total_area']:.1f} m²"
             )
         if sel.message:
-            lines.append(sel.message)
+            lines.append(_md_escape(sel.message))
         lines.append(
             "<span style='color:#48b268'>■</span> covered · <span style='color:#de6e54'>■</span> uncovered"
         )
@@ -426,9 +591,12 @@ class Workbench:
     # -- export -------------------------------------------------------------------------------------------
     def _on_export_plan(self, event: Any) -> None:
         client = event.client
+        expect = self._shown  # exactly the plan the page shows now
 
         def job() -> None:
-            name, doc = self.state.export_plan()
+            if expect is None:
+                raise MocppError("select a plan first")
+            name, doc = self.state.export_plan(expect=expect)
             if client is not None:
                 client.send_file_download(name, json.dumps(doc, indent=1).encode(), save_immediately=True)
 
@@ -448,12 +616,21 @@ class Workbench:
 
     # -- sessions -------------------------------------------------------------------------------------------
     def _refresh_sessions(self) -> None:
-        ids = self.state.sessions.list()
+        with self._sessions_lock:  # one listing at a time: an older one never lands after a newer one
+            self._refresh_sessions_locked()
+
+    def _refresh_sessions_locked(self) -> None:
+        checked = self.state.sessions.list_checked()
+        ids = [sid for sid, error in checked if error is None]
+        bad = [(sid, error) for sid, error in checked if error is not None]
         opts = ids or ["(none)"]
         if tuple(self.sessions_dd.options) != tuple(opts):
             self.sessions_dd.options = opts
         self.open_btn.disabled = not ids
-        self.sessions_md.content = f"{len(ids)} session(s) in `{self.state.sessions.root}`"
+        text = f"{len(ids)} session(s) in `{_md_escape(str(self.state.sessions.root))}`"
+        if bad:
+            text += f"  \n{len(bad)} unreadable, not listed; first: {_md_escape(str(bad[0][1])[:160])}"
+        self.sessions_md.content = text
 
     def _on_open_session(self, event: Any) -> None:
         sid = self.sessions_dd.value
@@ -462,20 +639,23 @@ class Workbench:
 
         def job() -> None:
             entry = self.state.reopen(sid)
+            self.state.set_error("")  # an earlier failure is no longer the news
             self._adopt_session_structure(entry)
-            self.run_md.content = f"reopened `{sid}` ({entry.planner}, {len(entry.plans())} plans)"
+            self.run_md.content = (
+                f"reopened `{sid}` ({_md_escape(entry.describe())}, {len(entry.plans())} plans)"
+            )
 
         self.executor.submit(self._guarded, job)
 
-    def _adopt_session_structure(self, entry) -> None:
-        """Show a reopened run's structure and settings when it is bundled or the one shown now."""
+    def _adopt_session_structure(self, entry: RunEntry) -> None:
+        """Show a reopened run's structure and settings: bundled, a kept upload, or the one shown now."""
         run = entry.run or {}
         info = run.get("structure") or {}
         with self.state.lock:
             current = self.state.structure
         try:
             settings = ModelSettings.from_dict(run.get("settings") or {})
-        except (MocppError, TypeError) as exc:
+        except (MocppError, TypeError, ValueError) as exc:
             self.state.set_error(f"session {entry.key}: {exc}")
             return
         structure = None
@@ -485,18 +665,32 @@ class Workbench:
             candidate = load_structure(info["name"])
             if candidate.sha256 == entry.structure_sha:
                 structure = candidate
+        if structure is None and self.meshes.has(entry.structure_sha):
+            structure = self.meshes.load(entry.structure_sha)
+            label = self._upload_label(entry.structure_sha)
+            if label not in self._uploads:
+                self._uploads[label] = entry.structure_sha
+                self.structure_dd.options = self._structure_options()
         if structure is None:
-            self.state.set_error(f"session {entry.key} is on a structure not loaded here; load it to inspect")
+            name = _md_escape(str(info.get("name", "?"))[:60])
+            self.state.set_error(
+                f"session {entry.key} is on structure {name!r}, which is not bundled or kept here; "
+                "upload that mesh to inspect it"
+            )
             return
         if structure is not current or settings != self.state.settings:
             if structure is not current:
-                self.structure_dd.value = structure.name
+                self.structure_dd.value = self._label_of(structure)
             self.settings_controls.show(settings)
             self._load(structure, settings)
 
     # -- lifecycle -------------------------------------------------------------------------------------------
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}"
+        """The address to open (with the token, when there is one)."""
+        host = "localhost" if self.host in ("0.0.0.0", "::", "") else self.host
+        host = f"[{host}]" if ":" in host else host
+        base = f"http://{host}:{self.port}/"
+        return f"{base}?token={self.guard.token}" if self.guard.token else base
 
     def stop(self) -> None:
         self.publisher.stop()
@@ -513,11 +707,42 @@ def serve(
     settings: ModelSettings | None = None,
     engine: str = "auto",
     workers: int = 1,
-) -> None:
-    """Run the workbench until interrupted."""
-    bench = Workbench(structure, host, port, sessions, settings, engine, workers)
+    token: str | None = "auto",
+    announce: Callable[[str], None] | None = None,
+) -> int:
+    """Run the workbench until SIGINT (exit code 130), SIGTERM or SIGHUP (0): runs are stopped and
+    their files written, worker pools closed. `announce(url)` is told the address actually bound."""
+    stop = threading.Event()
+    received: list[int] = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        received.append(signum)
+        stop.set()
+
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is not None:
+            previous[sig] = signal.signal(sig, on_signal)
     try:
-        while True:
-            time.sleep(3600)
+        bench = Workbench(
+            structure,
+            host,
+            port,
+            sessions,
+            settings,
+            engine,
+            workers,
+            verbose=False,
+            token=token,
+            strict_port=True,
+        )
+        try:
+            (announce or (lambda u: print(u, file=sys.stderr)))(bench.url())
+            while not stop.wait(1.0):
+                pass
+        finally:
+            bench.stop()
     finally:
-        bench.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 130 if received and received[0] == signal.SIGINT else 0

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import hashlib
+import json
 import threading
 import time
 import traceback
@@ -29,39 +31,31 @@ from mocpp_app.geometry.structure import Structure
 from mocpp_app.planners import get_planner, load_planners
 from mocpp_app.planners.base import Progress, Termination
 from mocpp_app.problem import InspectionProblem
-from mocpp_app.runs import SessionStore, plan_file, plan_to_dict, run_to_dict
+from mocpp_app.runs import SessionStore, plan_file, plan_to_dict
 from mocpp_app.settings import ModelSettings
 
 PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2")
 DEFAULT_REFERENCE = (1.01, 215.0)
+START_GUARD_S = 1.5  # a second Start within this time of an accepted one is a double click
 
 
 def execute_run(problem, planner_name, params, seed, termination, callback=None, session=None):
-    """runner.execute when the runner module exists; otherwise the same contract done locally."""
-    try:
-        from mocpp_app.planners.runner import execute
-    except ModuleNotFoundError as exc:
-        if exc.name != "mocpp_app.planners.runner":
-            raise
-        return _execute_locally(problem, planner_name, params, seed, termination, callback, session)
+    """The runner's contract: a run (with its session file kept up to date) and its run file."""
+    from mocpp_app.planners.runner import execute
+
     return execute(problem, planner_name, params, seed, termination, callback=callback, session=session)
 
 
-def _execute_locally(problem, planner_name, params, seed, termination, callback, session):
-    import moocore
+def plan_uid(waypoints: Any) -> str:
+    """A plan's identity within a run: a hash of its waypoints as the run file writes them (0.1 mm).
 
-    cls = get_planner(planner_name)
-    params = cls.resolve_params(params)
-    result = cls().solve(problem, params, seed, termination, callback)
-    obj = result.objectives()
-    nd = result.nondominated()
-    ref = DEFAULT_REFERENCE
-    hv = float(moocore.hypervolume(obj[nd], ref=ref)) if len(obj) else 0.0
-    run = run_to_dict(problem, result, reference_point=ref, hypervolume=hv)
-    if session is not None:
-        store, sid = session
-        store.save(sid, run)
-    return result, run
+    Plan ids of a run file are positions in the final population, and a running run's front is
+    renumbered every generation, so a selection names its plan by this instead: the same plan has
+    the same uid on the live front, in every partial session file and in the final run file.
+    """
+    pts = np.asarray(waypoints, dtype=float).reshape(-1, 3)
+    rounded = [[round(float(v), 4) for v in p] for p in pts]
+    return hashlib.sha256(json.dumps(rounded, separators=(",", ":")).encode()).hexdigest()[:12]
 
 
 @dataclass
@@ -79,6 +73,7 @@ class RunEntry:
     problem: InspectionProblem | None = None
     termination: Termination | None = None
     started: float = field(default_factory=time.time)
+    started_by: int | None = None  # the browser (viser client id) that pressed Start
     generation: int = 0
     evaluations: int = 0
     hypervolume: float = 0.0
@@ -87,9 +82,13 @@ class RunEntry:
     front: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     population: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     updates: int = 0
-    run: dict[str, Any] | None = None  # latest run file content (plans)
+    run: dict[str, Any] | None = None  # latest run file content (plans), validated
     live: tuple = ()  # PlanRecords of the latest streamed front (Progress.plans), while running
+    live_uids: tuple[str, ...] = ()  # plan_uid of each live record
     error: str = ""
+    thread: threading.Thread | None = None
+    _uids: dict[int, str] = field(default_factory=dict)  # run-file plan id -> uid (of `run`)
+    _uids_of: int = 0  # id() of the run dict _uids belongs to
 
     @property
     def active(self) -> bool:
@@ -103,21 +102,51 @@ class RunEntry:
         plans = [p for p in self.plans() if p.get("nondominated")]
         return sorted(plans, key=lambda p: (p["energy"], p["coverage_score"]))
 
+    def uid_of(self, plan: dict[str, Any]) -> str:
+        """The uid of a plan of this run's file (cached per run file)."""
+        if self._uids_of != id(self.run):
+            self._uids, self._uids_of = {}, id(self.run)
+        pid = int(plan["id"])
+        uid = self._uids.get(pid)
+        if uid is None:
+            uid = self._uids[pid] = plan_uid(plan["waypoints"])
+        return uid
+
+    def file_plan(self, uid: str) -> dict[str, Any] | None:
+        return next((p for p in self.plans() if self.uid_of(p) == uid), None)
+
+    def describe(self) -> str:
+        """Planner, seed and the parameters this run was started with (shown with the run)."""
+        params = ", ".join(f"{k} {v}" for k, v in sorted(self.params.items()))
+        return f"{self.planner} · seed {self.seed}" + (f" · {params}" if params else "")
+
 
 @dataclass
 class Selection:
-    """The plan being inspected."""
+    """The plan being inspected: one plan of one run, named by (run key, plan uid).
+
+    `plan_id` is the plan's id in the run's final run file, and None while the run is still going
+    (ids are renumbered every generation then) or when the plan is not in the final file (`gone`).
+    """
 
     seq: int
     run_key: str
-    plan_id: int
+    uid: str
     plan: dict[str, Any]
+    plan_id: int | None = None
     evaluation: dict[str, Any] | None = None
     covered: np.ndarray | None = None
     edge_collides: np.ndarray | None = None
     rendered: bool = False
     message: str = ""
-    live: bool = False  # taken from a running run's streamed front (plan_id = index in that front)
+    live: bool = False  # taken from a running run's streamed front
+    gone: bool = False  # the run ended and its final file does not hold this plan
+
+    @property
+    def name(self) -> str:
+        if self.plan_id is not None:
+            return f"plan {self.plan_id} (#{self.uid[:6]})"
+        return f"plan #{self.uid[:6]}"
 
 
 class WorkbenchState:
@@ -244,10 +273,14 @@ class WorkbenchState:
     def planners(self) -> dict[str, type]:
         return dict(load_planners())
 
-    def start_run(self, planner: str, params: dict[str, Any], seed: int) -> RunEntry:
+    def start_run(
+        self, planner: str, params: dict[str, Any], seed: int, client: int | None = None
+    ) -> RunEntry:
         """Start a run in a worker thread on the current problem; returns its entry at once."""
         cls = get_planner(planner)
         resolved = cls.resolve_params(params)
+        if isinstance(seed, bool) or not isinstance(seed, int | float) or not np.isfinite(seed) or seed < 0:
+            raise MocppError(f"random seed must be a non-negative integer, got {seed!r}")
         with self.lock:
             if self.problem is None or self.structure is None:
                 raise MocppError("the grid is not ready yet")
@@ -262,11 +295,12 @@ class WorkbenchState:
                 settings=self.settings.to_dict(),
                 problem=self.problem,
                 termination=Termination(),
+                started_by=client,
             )
             self.runs[key] = entry
             self.version += 1
-        thread = threading.Thread(target=self._worker, args=(entry,), name=f"run-{key}", daemon=True)
-        thread.start()
+        entry.thread = threading.Thread(target=self._worker, args=(entry,), name=f"run-{key}", daemon=True)
+        entry.thread.start()
         self._notify("runs")
         return entry
 
@@ -287,10 +321,13 @@ class WorkbenchState:
                 session=(self.sessions, entry.key),
             )
         except Exception as exc:  # noqa: BLE001 - reported in the page, the server keeps serving
-            traceback.print_exc()
+            if not isinstance(exc, MocppError):
+                traceback.print_exc()
             with self.lock:
                 entry.status = "failed"
                 entry.error = _one_line(exc)
+                entry.live, entry.live_uids = (), ()
+                self._remap_selection(entry)
                 self.version += 1
             self._notify("runs")
             return
@@ -305,15 +342,19 @@ class WorkbenchState:
             entry.elapsed_s = float(run.get("runtime_s") or entry.elapsed_s)
             if run.get("hypervolume") is not None:
                 entry.hypervolume = float(run["hypervolume"])
-            obj = np.array([[p["coverage_score"], p["energy"]] for p in entry.plans()], float).reshape(-1, 2)
-            nd = np.array([bool(p.get("nondominated")) for p in entry.plans()], bool)
+            obj, nd = _objectives(entry.plans())
             entry.front = obj[nd] if len(obj) else entry.front
             entry.population = obj
-            entry.fraction = 1.0
+            if not result.cancelled:
+                entry.fraction = 1.0
+            entry.live, entry.live_uids = (), ()
+            self._remap_selection(entry)
             self.version += 1
         self._notify("runs")
 
     def _on_progress(self, entry: RunEntry, progress: Progress) -> None:
+        live = tuple(getattr(progress, "plans", ()) or ())
+        uids = tuple(plan_uid(r.waypoints) for r in live)
         with self.lock:
             entry.generation = int(progress.generation)
             entry.evaluations = int(progress.evaluations)
@@ -321,7 +362,7 @@ class WorkbenchState:
             entry.elapsed_s = float(progress.elapsed_s)
             entry.front = np.asarray(progress.front, float).reshape(-1, 2).copy()
             entry.population = np.asarray(progress.population, float).reshape(-1, 2).copy()
-            entry.live = tuple(getattr(progress, "plans", ()) or ())
+            entry.live, entry.live_uids = live, uids
             frac = progress.fraction
             if frac is None:
                 gens = entry.params.get("generations")
@@ -335,15 +376,20 @@ class WorkbenchState:
             self.version += 1
         self._notify("progress")
 
-    def stop_runs(self) -> int:
-        """Ask every running run to stop (they keep what they found); returns how many."""
-        n = 0
+    def stop_run(self, key: str) -> bool:
+        """Ask one running run to stop (it keeps what it found); False if it is not running."""
         with self.lock:
-            for entry in self.runs.values():
-                if entry.active and entry.termination is not None:
-                    entry.termination.cancel.set()
-                    n += 1
-        return n
+            entry = self.runs.get(key)
+            if entry is None or not entry.active or entry.termination is None:
+                return False
+            entry.termination.cancel.set()
+            return True
+
+    def stop_runs(self) -> int:
+        """Ask every running run to stop (shutdown); returns how many."""
+        with self.lock:
+            keys = [e.key for e in self.runs.values() if e.active]
+        return sum(self.stop_run(k) for k in keys)
 
     def running(self) -> list[RunEntry]:
         with self.lock:
@@ -353,8 +399,21 @@ class WorkbenchState:
         with self.lock:
             return next(reversed(self.runs.values()), None) if self.runs else None
 
+    def shown_run(self) -> RunEntry | None:
+        """The run the Run tab shows and Stop acts on: the selected run if it is running, else the
+        most recently started running run, else the latest run."""
+        with self.lock:
+            sel = self.selection
+            chosen = self.runs.get(sel.run_key) if sel else None
+            if chosen is not None and chosen.active:
+                return chosen
+            running = [e for e in self.runs.values() if e.active]
+            return running[-1] if running else self.latest_run()
+
     def refresh_from_session(self, entry: RunEntry) -> None:
-        """Reload a running run's plans from its session file (the runner keeps it updated)."""
+        """Reload a running run's plans from its session file (the runner keeps it updated).
+
+        The file is validated on load; a bad or missing one leaves the entry as it was."""
         try:
             run = self.sessions.load(entry.key)
         except MocppError:
@@ -365,18 +424,15 @@ class WorkbenchState:
 
     # -- sessions ------------------------------------------------------------------------------------
     def reopen(self, session_id: str) -> RunEntry:
-        """Load a session's run file as a run (front, plans, settings); reuses a known entry."""
+        """Load a session's run file (validated: one-line MocppError) as a run; reuses a known entry."""
         with self.lock:
             if session_id in self.runs:
                 return self.runs[session_id]
         run = self.sessions.load(session_id)
-        if run.get("format") != "mocpp-run/1":
-            raise MocppError(f"session {session_id}: not a mocpp-run/1 file")
-        plans = list(run.get("plans") or [])
-        obj = np.array([[p["coverage_score"], p["energy"]] for p in plans], float).reshape(-1, 2)
-        nd = np.array([bool(p.get("nondominated")) for p in plans], bool)
+        plans = list(run["plans"])
+        obj, nd = _objectives(plans)
         history = run.get("history") or []
-        planner = run.get("planner") or {}
+        planner = run["planner"]
         with self.lock:
             entry = RunEntry(
                 key=session_id,
@@ -384,7 +440,7 @@ class WorkbenchState:
                 params=dict(planner.get("params") or {}),
                 seed=int(planner.get("seed") or 0),
                 colour=PALETTE[len(self.runs) % len(PALETTE)],
-                structure_sha=str((run.get("structure") or {}).get("sha256", "")),
+                structure_sha=str(run["structure"].get("sha256", "")),
                 settings=dict(run.get("settings") or {}),
                 status="reopened",
                 generation=int(history[-1]["generation"]) if history else 0,
@@ -408,8 +464,39 @@ class WorkbenchState:
             return [e for e in self.runs.values() if e.structure_sha == sha]
 
     # -- selection -------------------------------------------------------------------------------------
+    def _install(self, entry: RunEntry, uid: str, plan: dict[str, Any], live: bool) -> Selection:
+        """Make (entry, uid) the selection; called with the lock held."""
+        self._selection_seq += 1
+        plan_id = None if (live or entry.active) else int(plan["id"])
+        self.selection = Selection(self._selection_seq, entry.key, uid, plan, plan_id=plan_id, live=live)
+        self.version += 1
+        return self.selection
+
+    def _live_plan(self, entry: RunEntry, index: int) -> dict[str, Any]:
+        plan = plan_to_dict(entry.problem, entry.live[index], index, True)
+        plan["id"] = None  # a live plan has no run-file id yet
+        return plan
+
+    def _remap_selection(self, entry: RunEntry) -> None:
+        """After a run ends (lock held): the selected plan of this run gets its id in the final
+        file, with the file's scores, or is marked gone (still shown and exportable as what it is)."""
+        sel = self.selection
+        if sel is None or sel.run_key != entry.key:
+            return
+        plan = entry.file_plan(sel.uid)
+        if plan is not None:
+            sel.plan, sel.plan_id, sel.live, sel.gone = plan, int(plan["id"]), False, False
+            sel.message = ""
+        else:
+            sel.plan_id, sel.live, sel.gone = None, False, True
+            sel.message = (
+                f"the run ended and its final file does not hold plan #{sel.uid[:6]} "
+                "(it left the population); it is still shown and exported as it is"
+            )
+        self.version += 1
+
     def select(self, run_key: str, plan_id: int) -> Selection:
-        """Make a plan of a run the selection (cheap); `evaluate_selection` fills in its coverage."""
+        """Select a plan of a finished/reopened run by its run-file id."""
         with self.lock:
             entry = self.runs.get(run_key)
             if entry is None:
@@ -420,97 +507,97 @@ class WorkbenchState:
             plan = next((p for p in entry.plans() if int(p["id"]) == int(plan_id)), None)
             if plan is None:
                 raise MocppError(f"run {run_key} has no plan {plan_id} (yet)")
-            self._selection_seq += 1
-            self.selection = Selection(self._selection_seq, run_key, int(plan_id), plan)
-            self.version += 1
-            return self.selection
+            return self._install(entry, entry.uid_of(plan), plan, live=False)
 
-    def select_objectives(self, run_key: str, objectives: tuple[float, float]) -> Selection:
-        """Select the plan of a run closest to (coverage, energy): for fronts streamed without ids."""
+    def select_uid(self, run_key: str, uid: str, objectives: tuple[float, float] | None = None) -> Selection:
+        """Select exactly the plan `uid` of a run (a chart click); when it is no longer there (the
+        front moved on since the chart was drawn), the run's plan nearest `objectives`."""
         with self.lock:
             entry = self.runs.get(run_key)
             if entry is None:
                 raise MocppError(f"no run {run_key!r}")
-            live = entry.live if entry.active else ()
-        if live:
-            return self._select_live(entry, live, objectives)
+            if entry.active and uid in entry.live_uids:
+                i = entry.live_uids.index(uid)
+                return self._install(entry, uid, self._live_plan(entry, i), live=True)
+            if not entry.active:
+                plan = entry.file_plan(uid)
+                if plan is not None:
+                    return self._install(entry, uid, plan, live=False)
+        if objectives is None:
+            raise MocppError(f"run {run_key} no longer has plan #{uid[:6]}")
+        return self.select_objectives(run_key, objectives)
+
+    def select_objectives(self, run_key: str, objectives: tuple[float, float]) -> Selection:
+        """Select the plan of a run closest to (coverage, energy)."""
+        target = np.asarray(objectives, float)
+        if target.shape != (2,) or not np.isfinite(target).all():
+            raise MocppError("a point needs two finite numbers (coverage score, energy)")
+        with self.lock:
+            entry = self.runs.get(run_key)
+            if entry is None:
+                raise MocppError(f"no run {run_key!r}")
+            if entry.active and entry.live:
+                obj = np.array([r.objectives for r in entry.live], float).reshape(-1, 2)
+                i = _nearest(obj, target)
+                return self._install(entry, entry.live_uids[i], self._live_plan(entry, i), live=True)
         self.refresh_from_session(entry)
         with self.lock:
             plans = entry.plans()
             if not plans:
                 raise MocppError("this run has not written any plans yet; try again after its next update")
-            obj = np.array([[p["coverage_score"], p["energy"]] for p in plans], float)
-            scale = np.maximum(np.ptp(obj, axis=0), 1e-9)
-            d = np.linalg.norm((obj - np.asarray(objectives, float)) / scale, axis=1)
-            best = plans[int(np.argmin(d))]
-        return self.select(run_key, int(best["id"]))
+            obj, _ = _objectives(plans)
+            best = plans[_nearest(obj, target)]
+            return self._install(entry, entry.uid_of(best), best, live=False)
 
-    def _select_live(self, entry: RunEntry, live: tuple, objectives: tuple[float, float]) -> Selection:
-        """Select from the front a running planner streamed (its plans have no run-file ids yet)."""
-        obj = np.array([r.objectives for r in live], float).reshape(-1, 2)
-        scale = np.maximum(np.ptp(obj, axis=0), 1e-9)
-        index = int(np.argmin(np.linalg.norm((obj - np.asarray(objectives, float)) / scale, axis=1)))
-        problem = entry.problem
-        plan = plan_to_dict(problem, live[index], index, True)
-        with self.lock:
-            self._selection_seq += 1
-            self.selection = Selection(self._selection_seq, entry.key, index, plan, live=True)
-            self.version += 1
-            return self.selection
+    def _front_of(self, entry: RunEntry) -> list[tuple[str, Callable[[], dict[str, Any]], bool]]:
+        """The run's front in stepping order (by energy) as (uid, plan maker, live); lock held."""
+        if entry.active and entry.live:
+            order = sorted(range(len(entry.live)), key=lambda i: entry.live[i].objectives[::-1])
+            return [(entry.live_uids[i], lambda i=i: self._live_plan(entry, i), True) for i in order]
+        return [(entry.uid_of(p), lambda p=p: p, False) for p in entry.front_plans()]
 
-    def _stepping_context(self) -> tuple:
-        """The selection, the run to step along (the selected one, else the latest) and, while that
-        run is active, its live plans with their order by energy."""
+    def front_uids(self) -> tuple[RunEntry | None, list[str]]:
+        """The run the slider steps along and its front's uids in order (the slider's positions)."""
         with self.lock:
             sel = self.selection
             entry = self.runs.get(sel.run_key) if sel else self.latest_run()
-        live = entry.live if entry is not None and entry.active else ()
-        order = sorted(range(len(live)), key=lambda i: live[i].objectives[::-1])
-        return sel, entry, live, order
+            if entry is None:
+                return None, []
+            return entry, [u for u, _, _ in self._front_of(entry)]
+
+    def _step_to(self, index: int | None, delta: int) -> Selection | None:
+        with self.lock:
+            sel = self.selection
+            entry = self.runs.get(sel.run_key) if sel else self.latest_run()
+        if entry is None:
+            return None
+        if not entry.active and not entry.front_plans():
+            self.refresh_from_session(entry)
+        with self.lock:
+            front = self._front_of(entry)
+            if not front:
+                return None
+            uids = [u for u, _, _ in front]
+            if index is None:
+                at = (
+                    uids.index(sel.uid)
+                    if sel is not None and sel.run_key == entry.key and sel.uid in uids
+                    else None
+                )
+                k = (0 if delta >= 0 else len(uids) - 1) if at is None else at + delta
+            else:
+                k = index
+            k = max(0, min(len(uids) - 1, int(k)))
+            uid, make, live = front[k]
+            return self._install(entry, uid, make(), live=live)
 
     def step(self, delta: int) -> Selection | None:
         """Move the selection along its run's front (by energy); start at the latest run's front."""
-        sel, entry, live, order = self._stepping_context()
-        if entry is None:
-            return None
-        if live:
-            at = (
-                order.index(sel.plan_id)
-                if sel and sel.live and sel.run_key == entry.key and sel.plan_id in order
-                else None
-            )
-            k = (
-                (0 if delta >= 0 else len(order) - 1)
-                if at is None
-                else max(0, min(len(order) - 1, at + delta))
-            )
-            return self._select_live(entry, live, live[order[k]].objectives)
-        front = entry.front_plans()
-        if not front:
-            self.refresh_from_session(entry)
-            front = entry.front_plans()
-        if not front:
-            return None
-        ids = [int(p["id"]) for p in front]
-        if sel is None or sel.run_key != entry.key or sel.plan_id not in ids:
-            index = 0 if delta >= 0 else len(ids) - 1
-        else:
-            index = max(0, min(len(ids) - 1, ids.index(sel.plan_id) + delta))
-        return self.select(entry.key, ids[index])
+        return self._step_to(None, delta)
 
     def select_index(self, index: int) -> Selection | None:
         """Select the index-th plan (by energy) of the selected or latest run's front (the slider)."""
-        sel, entry, live, order = self._stepping_context()
-        if entry is None:
-            return None
-        if live:
-            k = order[max(0, min(len(order) - 1, int(index)))]
-            return self._select_live(entry, live, live[k].objectives)
-        front = entry.front_plans()
-        if not front:
-            return None
-        index = max(0, min(len(front) - 1, int(index)))
-        return self.select(entry.key, int(front[index]["id"]))
+        return self._step_to(int(index), 0)
 
     def problem_of(self, entry: RunEntry) -> InspectionProblem | None:
         """The problem a run's plans belong to (the run's own, or the current one if it matches)."""
@@ -521,7 +608,7 @@ class WorkbenchState:
                 return None
             try:
                 settings = ModelSettings.from_dict(entry.settings)
-            except (MocppError, TypeError):
+            except (MocppError, TypeError, ValueError):
                 return None
             structure = self.structure
         return self.problem_for(structure, settings)
@@ -549,12 +636,18 @@ class WorkbenchState:
         return prob.evaluate(points)
 
     # -- export ----------------------------------------------------------------------------------------
-    def export_plan(self) -> tuple[str, dict[str, Any]]:
-        """The selected plan as a mocpp-plan/1 document, and a file name for it (may evaluate: slow)."""
+    def export_plan(self, expect: tuple[str, str] | None = None) -> tuple[str, dict[str, Any]]:
+        """The selected plan as a mocpp-plan/1 document and a file name (may evaluate: slow).
+
+        Exactly the plan shown: its waypoints and scores, named by its run and id (or uid while it has
+        no id). With `expect=(run key, uid)` (what the page showed when Download was pressed) a
+        selection that changed in the meantime is refused instead of exporting another plan."""
         with self.lock:
             sel = self.selection
             if sel is None:
                 raise MocppError("select a plan first")
+            if expect is not None and (sel.run_key, sel.uid) != tuple(expect):
+                raise MocppError("the selection changed while downloading; press Download plan again")
         if sel.evaluation is None:
             self.evaluate_selection(sel)
         with self.lock:
@@ -571,7 +664,9 @@ class WorkbenchState:
                 for k in ("coverage_score", "energy", "collisions"):
                     plan[k] = sel.evaluation[k]
             doc = plan_file(run, plan, entry.planner)
-            return f"{entry.key}-plan{sel.plan_id}.json", copy.deepcopy(doc)
+            doc["source"] = {"run": entry.key, "plan_id": sel.plan_id, "plan_uid": sel.uid}
+            tag = f"plan{sel.plan_id}" if sel.plan_id is not None else f"plan-{sel.uid[:12]}"
+            return f"{entry.key}-{tag}.json", copy.deepcopy(doc)
 
     def export_run(self) -> tuple[str, dict[str, Any]]:
         """The selected (or latest) run's run file."""
@@ -593,18 +688,23 @@ class WorkbenchState:
         import moocore
 
         runs = self.comparable()
-        refs = [
-            tuple((e.run or {}).get("reference_point") or DEFAULT_REFERENCE)
-            for e in runs
-            if e.run is not None
-        ]
+        refs = []
+        for e in runs:
+            ref = (e.run or {}).get("reference_point")
+            if isinstance(ref, list | tuple) and len(ref) == 2 and np.isfinite(np.asarray(ref, float)).all():
+                refs.append(tuple(float(v) for v in ref))
         ref = np.max(np.array(refs or [DEFAULT_REFERENCE], float), axis=0)
         rows = []
         with self.lock:
             for e in runs:
-                front = np.asarray(e.front, float).reshape(-1, 2)
-                inside = front[(front < ref).all(axis=1)] if len(front) else front
-                hv = float(moocore.hypervolume(inside, ref=ref)) if len(inside) else 0.0
+                try:
+                    front = np.asarray(e.front, float).reshape(-1, 2)
+                    front = front[np.isfinite(front).all(axis=1)]
+                    inside = front[(front < ref).all(axis=1)] if len(front) else front
+                    hv = float(moocore.hypervolume(inside, ref=ref)) if len(inside) else 0.0
+                except (TypeError, ValueError) as exc:  # one bad entry never hides the others
+                    e.error = e.error or f"cannot compare: {_one_line(exc)}"
+                    continue
                 rows.append(
                     {
                         "key": e.key,
@@ -620,14 +720,33 @@ class WorkbenchState:
                 )
         return rows, tuple(float(x) for x in ref)
 
-    def close(self) -> None:
+    def close(self, wait_s: float = 20.0) -> None:
+        """Stop every run, wait (up to `wait_s`) for them to write their cancelled run files, then
+        close every problem (their coverage worker pools)."""
         self.stop_runs()
+        deadline = time.monotonic() + wait_s
+        with self.lock:
+            threads = [e.thread for e in self.runs.values() if e.thread is not None]
+        for t in threads:
+            t.join(max(0.0, deadline - time.monotonic()))
         self._inspector.shutdown(wait=False, cancel_futures=True)
         with self.lock:
             problems = [*self._problems.values(), *self._inspect_problems.values()]
         for p in problems:
             with contextlib.suppress(Exception):
                 p.close()
+
+
+def _objectives(plans: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 2) objectives and the non-dominated mask of validated plans."""
+    obj = np.array([[p["coverage_score"], p["energy"]] for p in plans], float).reshape(-1, 2)
+    nd = np.array([bool(p.get("nondominated")) for p in plans], bool)
+    return obj, nd
+
+
+def _nearest(obj: np.ndarray, target: np.ndarray) -> int:
+    scale = np.maximum(np.ptp(obj, axis=0), 1e-9)
+    return int(np.argmin(np.linalg.norm((obj - target) / scale, axis=1)))
 
 
 def _one_line(exc: BaseException) -> str:

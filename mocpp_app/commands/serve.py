@@ -1,8 +1,16 @@
-"""`mocpp serve`: the browser workbench (viser), bound to 127.0.0.1 unless --host says otherwise."""
+"""`mocpp serve`: the browser workbench (viser), bound to 127.0.0.1 unless --host says otherwise.
+
+It prints the address it actually bound, with a per-launch token (`?token=...`) that the page and its
+websocket must present; `--no-token` serves without one (the Origin/Host checks stay). A port that is
+taken is refused (one line, exit 2) rather than silently replaced by the next one. SIGINT ends it with
+130, SIGTERM and SIGHUP with 0, after stopping the runs (their run files written) and the workers.
+"""
 
 from __future__ import annotations
 
-from mocpp_app.commands.common import add_settings_options, note, settings_from_args
+import sys
+
+from mocpp_app.commands.common import add_settings_options, settings_from_args
 
 
 def register(sub) -> None:
@@ -16,9 +24,14 @@ def register(sub) -> None:
     p.add_argument(
         "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)"
     )
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 = any free port)")
     p.add_argument(
         "--sessions", default="sessions", metavar="DIR", help="where runs are kept (default ./sessions)"
+    )
+    p.add_argument(
+        "--no-token",
+        action="store_true",
+        help="serve without the per-launch access token (only for trusted machines and networks)",
     )
     add_settings_options(p)
     p.add_argument("--quiet", action="store_true")
@@ -28,9 +41,21 @@ def register(sub) -> None:
 def run(args) -> int:
     from mocpp_app.app.server import serve
     from mocpp_app.coverage.service import default_workers
+    from mocpp_app.errors import MocppError
 
+    if not 0 <= args.port <= 65535:
+        raise MocppError(f"--port must be between 0 and 65535, got {args.port}")
+    if args.workers is not None and args.workers < 1:
+        raise MocppError(f"--workers must be at least 1, got {args.workers}")
     settings = settings_from_args(args)
     workers = args.workers or default_workers(args.engine)
-    note(args, f"mocpp workbench on http://{args.host}:{args.port} (sessions in {args.sessions})")
-    serve(args.structure, args.host, args.port, args.sessions, settings, args.engine, workers)
-    return 0
+
+    def announce(url: str) -> None:
+        # The address is the one thing `serve` must say even with --quiet: without it (and its token)
+        # the workbench cannot be opened.
+        print(f"mocpp workbench on {url} (sessions in {args.sessions})", file=sys.stderr, flush=True)
+
+    token = None if args.no_token else "auto"
+    return serve(
+        args.structure, args.host, args.port, args.sessions, settings, args.engine, workers, token, announce
+    )
