@@ -41,6 +41,8 @@ _worker: dict = {}
 _EMPTY = np.zeros(0, dtype=np.uint32)
 _EXIT_NO_ENGINE = 3  # a worker's exit code when its engine cannot be made (retrying will not help)
 _WATCH_S = 0.25  # how often a worker checks that its parent is alive
+# Sent to the whole process group by a terminal (Ctrl-C, the terminal closed): the parent decides.
+_GROUP_SIGNALS = {signal.SIGINT, signal.SIGHUP}
 
 
 class CoverageWorkerError(MocppError):
@@ -60,8 +62,9 @@ def _init_worker(
 ) -> None:
     # Ctrl-C and a closed terminal reach the whole process group: the parent decides (it cancels
     # cleanly and then closes the pool); workers must not die mid-batch.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    for sig in _GROUP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _GROUP_SIGNALS)  # blocked while it started
     # The parent's stdout carries results (and may be a pipe into `tee`): a worker neither writes
     # to it nor holds it open; what a worker prints goes to stderr.
     try:
@@ -131,6 +134,21 @@ def default_workers(engine: str = "auto") -> int:
     return cores
 
 
+@contextlib.contextmanager
+def _group_signals_blocked(on: bool = True):
+    """Processes started inside inherit the signal mask: a Ctrl-C or a closed terminal cannot kill a
+    worker before it ignores them, nor the multiprocessing resource tracker (which ignores SIGINT
+    but not SIGHUP) at all. Only this thread's mask changes."""
+    if not on:
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _GROUP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def _frames(piece: Piece) -> int:
     return sum(len(v) for _, group in piece for v in group)
 
@@ -165,10 +183,12 @@ def _stop(pool: ProcessPoolExecutor, procs: list, grace: float, kill: bool = Fal
 def describe_exit(procs: list) -> str:
     """Why a pool broke, from its workers' exit codes. When one worker dies the executor terminates
     the others (SIGTERM), so a code other than that one names the cause."""
-    codes = [(p.pid, p.exitcode) for p in procs if p.exitcode is not None]
-    cause = [c for c in codes if c[1] != -signal.SIGTERM] or codes
+    codes = [(p.pid, p.exitcode) for p in procs]
+    cause = [c for c in codes if c[1] is not None and c[1] != -signal.SIGTERM]
     if not cause:
-        return "a coverage worker died"
+        if any(c[1] is None for c in codes) or not codes:  # reaped by someone else: code unknown
+            return "a coverage worker died"
+        cause = codes
     pid, code = cause[0]
     if code < 0:
         try:
@@ -207,8 +227,9 @@ class VisibilityService:
     """
 
     max_restarts = 3  # pool restarts allowed within one batch before giving up
-    piece_timeout_s = 120.0  # a piece (and the worker start) that takes longer than this ...
+    piece_timeout_s = 60.0  # a piece that takes longer than this ...
     frame_timeout_s = 1.0  # ... plus this per frame (1-10 ms normally) is taken for a hung worker
+    start_timeout_s = 120.0  # and the first answer of a new pool may take this much longer
     close_grace_s = 2.0  # close(): how long workers may take to exit before they are killed
 
     def __init__(
@@ -281,14 +302,17 @@ class VisibilityService:
         return out
 
     # -- the pool --------------------------------------------------------------------------------
-    def _get_pool(self) -> ProcessPoolExecutor:
+    def _get_pool(self) -> tuple[ProcessPoolExecutor, bool]:
+        """The pool, and whether it was made just now (its workers still have to start)."""
         with self._pool_lock:
-            if self._pool is None:
-                ctx = multiprocessing.get_context("spawn")  # never fork a process holding a GL context
-                threads = max(1, (os.cpu_count() or 1) // self.workers)
-                args = (*self._mesh, self.engine_name, threads, os.getpid())
+            if self._pool is not None:
+                return self._pool, False
+            ctx = multiprocessing.get_context("spawn")  # never fork a process holding a GL context
+            threads = max(1, (os.cpu_count() or 1) // self.workers)
+            args = (*self._mesh, self.engine_name, threads, os.getpid())
+            with _group_signals_blocked():  # the resource tracker starts here
                 self._pool = ProcessPoolExecutor(self.workers, ctx, _init_worker, args)
-            return self._pool
+            return self._pool, True
 
     def _run_pieces(self, pieces: list[Piece]) -> list:
         """Every piece's result, in order; pieces lost with a dead or hung pool are rendered again
@@ -297,17 +321,20 @@ class VisibilityService:
         closes = self._closes
         restarts = 0
         while True:
-            pool = self._get_pool()
+            pool, fresh = self._get_pool()
             futures: list[tuple[int, Future]] = []
             hung = 0.0  # the time limit a piece ran out of
             limit = 0.0
             try:
-                for k, piece in enumerate(pieces):
-                    if results[k] is None:
-                        futures.append((k, pool.submit(_work, piece)))
+                with _group_signals_blocked(fresh):  # a new pool starts its workers in submit()
+                    for k, piece in enumerate(pieces):
+                        if results[k] is None:
+                            futures.append((k, pool.submit(_work, piece)))
                 for k, fut in futures:
                     limit = self.piece_timeout_s + self.frame_timeout_s * _frames(pieces[k])
+                    limit += self.start_timeout_s if fresh else 0.0
                     results[k] = fut.result(timeout=limit)
+                    fresh = False
                 return results
             except (BrokenProcessPool, CancelledError, RuntimeError) as exc:
                 # RuntimeError: a submit to a pool that close() (in another thread) shut down
@@ -321,12 +348,12 @@ class VisibilityService:
             if self._closes != closes:
                 raise CoverageWorkerError("the coverage workers were stopped (the run is ending)")
             reason = self._discard(pool, hung)
+            if reason.endswith(f"exited with code {_EXIT_NO_ENGINE}"):
+                raise CoverageWorkerError(f"{reason}: it could not make its coverage engine (see above)")
             restarts += 1
             self.worker_restarts += 1
             self.restart_reasons.append(reason)
             lost = sum(r is None for r in results)
-            if reason.endswith(f"exited with code {_EXIT_NO_ENGINE}"):
-                raise CoverageWorkerError(f"{reason}: it could not make its coverage engine (see above)")
             if restarts > self.max_restarts:
                 raise CoverageWorkerError(
                     f"{reason}; the coverage workers failed {restarts} times in one batch, giving up "
