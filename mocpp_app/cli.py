@@ -107,10 +107,13 @@ def _error(message: Any) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mocpp_app.commands.common import prepare_outputs
+    from mocpp_app.commands.common import CancelOnSignal, prepare_outputs
 
     saved = sys.stdout, sys.stderr
     sys.stdout, sys.stderr = SafeStream(sys.stdout), SafeStream(sys.stderr)
+    # Outside a command's own handling, SIGTERM and SIGHUP end it like Ctrl-C: context managers
+    # unwind (locks released, temporary files removed) and the exit code is 128 + signum.
+    signals = CancelOnSignal().__enter__()
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -136,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
             first = str(exc).splitlines()[0][:200] if str(exc) else ""
             return _error(f"unexpected {type(exc).__name__}: {first} (MOCPP_DEBUG=1 shows the traceback)")
     finally:
+        signals.__exit__(None, None, None)
         for stream in (sys.stdout, sys.stderr):
             with contextlib.suppress(Exception):
                 stream.flush()

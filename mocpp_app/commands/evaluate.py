@@ -19,6 +19,7 @@ from mocpp_app.commands.common import (
     given_settings,
     note,
     problem_from_args,
+    settings_from_args,
 )
 from mocpp_app.errors import MocppError
 from mocpp_app.runs import (
@@ -65,18 +66,21 @@ def run(args) -> int:
     doc = read_json(args.plan, "plan file")
     points = waypoints_from_json(doc, source)
     structure, settings = _recorded(doc, source)
+    notes = []  # printed once the plan is scored: a refusal stays one line
     if args.structure is None:
         name = (structure or {}).get("name")
         if not isinstance(name, str) or not name:
             raise MocppError(f"{source}: records no structure; give --structure S")
         args.structure = name
-        note(args, f"structure {name} (recorded in {source})")
+        notes.append(f"structure {name} (recorded in {source})")
     overridden = given_settings(args)
-    if settings and overridden:
-        note(
-            args,
-            f"settings recorded in {source}, except --{', --'.join(n.replace('_', '-') for n in overridden)}",
-        )
+    if settings:
+        try:
+            settings_from_args(args, settings)
+        except MocppError as exc:
+            raise MocppError(f"{source}: recorded {exc}") from None
+        flags = ", ".join("--" + n.replace("_", "-") for n in overridden)
+        notes.append(f"settings recorded in {source}" + (f", except {flags}" if flags else ""))
     with problem_from_args(args, workers=1, base_settings=settings) as problem:
         recorded_sha = (structure or {}).get("sha256")
         if isinstance(recorded_sha, str) and recorded_sha and recorded_sha != problem.structure.sha256:
@@ -86,13 +90,14 @@ def run(args) -> int:
                     f"{source} was planned on {what}, not on {args.structure} (sha256 "
                     f"{problem.structure.sha256[:12]}...); give --other-structure to score it anyway"
                 )
-            note(args, f"warning: {source} was planned on {what}; scoring it on {args.structure}")
+            notes.append(f"warning: {source} was planned on {what}; scored on {args.structure}")
         with np.errstate(all="ignore"):
             scores = problem.evaluate(points).to_dict()
     bad = [k for k, v in scores.items() if isinstance(v, float) and not math.isfinite(v)]
     if bad:
-        raise MocppError(
-            f"{source}: the plan's {', '.join(bad)} is not a finite number (waypoints too far apart?)"
-        )
+        names = ", ".join(bad)
+        raise MocppError(f"{source}: the plan's {names} is not a finite number (waypoints too far apart?)")
     emit_json(args, scores)
+    for line in notes:
+        note(args, line)
     return 0

@@ -71,7 +71,7 @@ def run(args) -> int:
     """Run the planner; SIGINT, SIGTERM or SIGHUP finish the generation, write the run file and
     exit 128 + signum (130, 143, 129); the run file is written (or kept elsewhere) in every case."""
     from mocpp_app.commands.progress import PlanProgressBar
-    from mocpp_app.planners import get_planner
+    from mocpp_app.planners import get_planner, load_planners
     from mocpp_app.planners.base import Termination
     from mocpp_app.planners.runner import execute
     from mocpp_app.runs import SessionStore, show_path, write_json_with_fallback
@@ -80,7 +80,9 @@ def run(args) -> int:
     params = planner_params_from_args(args, cls)
     declared = {p.name for p in cls.params} | {"generations", "evaluations"}  # the last two: Termination
     unused = sorted(k[6:] for k, v in vars(args).items() if k.startswith("param_") and v is not None)
+    others = {p.name: p for other in load_planners().values() for p in other.params}
     for name in (n for n in unused if n not in declared):
+        others[name].parse(getattr(args, f"param_{name}"))  # a bad value is refused even if unused
         note(args, f"--{name.replace('_', '-')} is not a {cls.name} parameter; ignored")
     termination = Termination(
         max_generations=_int_option(args, "generations"),
