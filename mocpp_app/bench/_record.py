@@ -1,5 +1,7 @@
 """`mocpp bench ... --record`: the figures a benchmark printed, kept in docs/benchmarks.md.
 
+Every benchmark prints, first, the platform, GL, engine and workers line (coverage/about.py).
+
 One section per benchmark command line (the options that differ from their defaults), stamped with
 the commit and the machine that measured it, so no figure outlives the code it describes: running
 the same command again replaces its section.
@@ -123,6 +125,17 @@ class _Tee(io.TextIOBase):
             stream.flush()
 
 
+def _with_summary(func, args: argparse.Namespace) -> int:
+    """Every benchmark's first line says what measured it: platform, GL, engine and workers."""
+    from mocpp_app.coverage.about import engine_summary, warn_slow_engine_once
+
+    main = getattr(args, "main", None)  # bench coverage: the engine measured, in this process
+    engine = main or getattr(args, "engine", "auto")
+    sys.stdout.write(engine_summary(engine, 1 if main else getattr(args, "workers", None)) + "\n")
+    warn_slow_engine_once(engine)
+    return func(args)
+
+
 def add_record_option(parser: argparse.ArgumentParser, name: str) -> None:
     """Give a benchmark `--record [FILE]`; its run function then also updates that markdown file."""
     parser.add_argument(
@@ -137,10 +150,10 @@ def add_record_option(parser: argparse.ArgumentParser, name: str) -> None:
 
     def run(args: argparse.Namespace) -> int:
         if not args.record:
-            return func(args)
+            return _with_summary(func, args)
         captured = io.StringIO()
         with contextlib.redirect_stdout(_Tee(sys.stdout, captured)):
-            rc = func(args)
+            rc = _with_summary(func, args)
         if not rc:
             stamp = f"commit `{commit_stamp()}` · {datetime.now(UTC):%Y-%m-%d %H:%M} UTC · {machine_line()}"
             update_section(Path(args.record), command_title(parser, args, name), captured.getvalue(), stamp)
