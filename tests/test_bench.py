@@ -75,6 +75,6 @@ def test_record_keeps_one_stamped_section_per_command_line(tmp_path, capsys):
     assert "## `mocpp bench coverage --structure sphere --edges 3 --resolution 64`" in titles
     assert text.count("commit `") == 3 and "cores" in text
     # Each section opens with what measured it: the main engine, in this process.
-    assert text.count("| engine raster: chosen with --engine | workers 1") == 3
+    assert text.count("| engine raster: ") == 3 and text.count("| workers 1 (given)") == 3
     # The section holds exactly what the last run of that command printed.
     assert "edges: 3, frames:" in text and printed.count("edges: 2, frames:") == 3
