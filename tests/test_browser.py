@@ -184,10 +184,12 @@ def canvas_pixels(pg) -> np.ndarray:
 def test_page_needs_the_token(page, bench):
     """The printed URL carries the launch token; the bare address is refused (issue 14)."""
     assert "?token=" in bench.url()
-    other = page.context.new_page()
+    other = page.context.new_page()  # localhost: another cookie jar than the 127.0.0.1 page's
     try:
-        response = other.goto(f"http://127.0.0.1:{bench.port}/?token=wrong")
-        assert response.status == 403 and "token" in other.content()
+        for url in (f"http://localhost:{bench.port}/", f"http://localhost:{bench.port}/?token=wrong"):
+            response = other.goto(url)
+            assert response.status == 403 and "token" in other.content()
+        assert other.goto(bench.url().replace("127.0.0.1", "localhost")).status == 200
     finally:
         other.close()
 

@@ -445,3 +445,26 @@ def test_serve_refuses_a_taken_port_in_one_line(tmp_path):
         "choose another with --port (0 = any free port)"
     ]
     assert not Path(tmp_path / "s").exists() or not list(Path(tmp_path / "s").iterdir())
+
+
+def test_upload_units_and_up_axis(bench):
+    if bench.units_dd is None:
+        pytest.skip("geometry does not offer units yet")
+    with client(bench) as conn:
+        n = len(bench.filter.refused)
+        update(conn, bench.units_dd, "furlong")
+        wait(lambda: len(bench.filter.refused) > n, timeout=10)
+        update(conn, bench.units_dd, "mm")
+        wait(lambda: bench.units_dd.value == "mm", timeout=10)
+        upload(conn, bench, "cad.stl", _stl(4000.0))  # a CAD cube in millimetres
+        wait(lambda: bench.state.structure.name == "cad", timeout=30)
+        assert max(bench.state.structure.extents) == pytest.approx(4.0)
+        assert "read in mm" in bench.structure_md.content
+        update(conn, bench.units_dd, "cm")  # re-read the kept upload with other units
+        wait(lambda: max(bench.state.structure.extents) == pytest.approx(40.0), timeout=30)
+        bench._load(bench._structure_by_label("sphere"))
+        wait(lambda: bench.state.structure.name == "sphere", timeout=60)
+        update(conn, bench.units_dd, "m")  # the sphere is bundled: nothing is re-read
+        wait(lambda: bench.units_dd.value == "m", timeout=10)
+    wait(lambda: bench.state.problem is not None, timeout=60)
+    assert bench.state.structure.name == "sphere"

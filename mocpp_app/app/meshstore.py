@@ -80,8 +80,9 @@ class MeshStore:
     def has(self, sha: str) -> bool:
         return self._file(sha) is not None
 
-    def load(self, sha: str) -> Structure:
-        """The kept mesh with this hash, re-read and checked against the hash."""
+    def load(self, sha: str, **read: str) -> Structure:
+        """The kept mesh with this hash, re-read and checked against the hash; `read` (units, up_axis)
+        says how to read it, as it did for the upload."""
         path = self._file(sha)
         if path is None:
             raise MocppError(f"no kept upload with sha256 {str(sha)[:12]}…")
@@ -91,7 +92,7 @@ class MeshStore:
         if hashlib.sha256(data).hexdigest() != sha:
             raise MocppError(f"kept upload {sha[:12]}… does not match its hash (changed on disk); not loaded")
         name = self.name_of(sha)
-        return structure_from_bytes(data, path.name, name=name, source=f"upload:{name}")
+        return structure_from_bytes(data, path.name, name=name, source=f"upload:{name}", **read)
 
     def list(self) -> list[str]:
         """sha256 of every kept upload (oldest first)."""

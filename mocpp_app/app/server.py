@@ -51,6 +51,11 @@ from mocpp_app.geometry.structure import (
     structure_from_bytes,
 )
 from mocpp_app.runs import SessionStore
+
+try:  # units and up axis of uploads (geometry may not offer them yet)
+    from mocpp_app.geometry.structure import UNITS, UP_AXES, unit_hint
+except ImportError:  # pragma: no cover - older geometry
+    UNITS, UP_AXES, unit_hint = {}, {}, None
 from mocpp_app.settings import ModelSettings
 
 UPLOAD_MIME = ".stl,.obj,.ply,.off,.glb,.gltf"
@@ -146,6 +151,16 @@ class Workbench:
                 "kept with the sessions so runs on it can be reopened",
             )
             self.upload.on_upload(self._on_upload)
+            self.units_dd = self.up_dd = None
+            if unit_hint is not None:
+                self.units_dd = gui.add_dropdown(
+                    "upload units", list(UNITS), initial_value="m", hint="the file's length unit"
+                )
+                self.up_dd = gui.add_dropdown(
+                    "upload up axis", list(UP_AXES), initial_value="z", hint="the file's up direction"
+                )
+                self.units_dd.on_update(self._on_read_options)
+                self.up_dd.on_update(self._on_read_options)
             self.structure_md = gui.add_markdown("loading…")
             self.grid_cb = gui.add_checkbox("show grid", True, hint="draw the candidate waypoints")
             self.grid_cb.on_update(lambda _e: self.scene.set_grid_visible(self.grid_cb.value))
@@ -283,8 +298,12 @@ class Workbench:
         # viser keeps the last upload as the button's value: drop it, the bytes live on in the job only.
         self.upload._impl.value = viser.UploadedFile(name="", content=b"")
 
+        read = self._read_options()
+
         def job() -> None:
-            structure = structure_from_bytes(content, name, name=Path(name).stem, source=f"upload:{name}")
+            structure = structure_from_bytes(
+                content, name, name=Path(name).stem, source=f"upload:{name}", **read
+            )
             sha = self.meshes.keep(content, name, structure.name)
             if sha != structure.sha256:
                 raise MocppError(f"{name}: the kept copy does not match the upload")
@@ -295,6 +314,23 @@ class Workbench:
             self._load(structure)
 
         self.executor.submit(self._guarded, job)
+
+    def _read_options(self) -> dict[str, str]:
+        """How uploads are read (units, up axis), when geometry offers it."""
+        if self.units_dd is None or self.up_dd is None:
+            return {}
+        return {"units": self.units_dd.value, "up_axis": self.up_dd.value}
+
+    def _on_read_options(self, event: Any) -> None:
+        """Units or up axis changed: re-read the shown upload (kept on disk) with them."""
+        if getattr(event, "client", None) is None:
+            return
+        with self.state.lock:
+            current = self.state.structure
+        if current is None or not self.meshes.has(current.sha256) or current.name in bundled_names():
+            return
+        read = self._read_options()
+        self.executor.submit(self._guarded, lambda: self._load(self.meshes.load(current.sha256, **read)))
 
     def _on_settings(self, event: Any) -> None:
         if getattr(event, "client", None) is None:
@@ -354,6 +390,11 @@ class Workbench:
             lines.append(f"grid: {status}…" if status == "building grid" else f"grid: {status}")
         if s.dropped_degenerate:
             lines.append(f"dropped {s.dropped_degenerate} zero-area triangles")
+        if getattr(s, "units", "m") != "m" or getattr(s, "up_axis", "z") != "z":
+            lines.append(f"read in {s.units}, up axis {s.up_axis}")
+        hint = unit_hint(s) if unit_hint is not None else None
+        if hint:
+            lines.append(f"<span style='color:#b26a00'>{_md_escape(hint)}; or pick them below</span>")
         self.structure_md.content = "  \n".join(lines)
 
     # -- runs ------------------------------------------------------------------------------------------
@@ -666,7 +707,8 @@ class Workbench:
             if candidate.sha256 == entry.structure_sha:
                 structure = candidate
         if structure is None and self.meshes.has(entry.structure_sha):
-            structure = self.meshes.load(entry.structure_sha)
+            read = {k: str(info[k]) for k in ("units", "up_axis") if k in info and unit_hint is not None}
+            structure = self.meshes.load(entry.structure_sha, **read)
             label = self._upload_label(entry.structure_sha)
             if label not in self._uploads:
                 self._uploads[label] = entry.structure_sha
