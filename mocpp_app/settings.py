@@ -7,8 +7,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
+
+from numpy import bool_ as np_bool
 
 from mocpp_app.errors import MocppError
 
@@ -63,10 +66,22 @@ class ModelSettings:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, bool):
+            if f.type in ("bool", bool):
+                if not isinstance(value, bool | np_bool):
+                    raise MocppError(f"setting {f.name} must be true or false, got {value!r}")
                 continue
+            if f.type not in ("float", float, "int", int):
+                continue  # e.g. an optional or text field: its own checks apply
+            if isinstance(value, bool | np_bool) or not isinstance(value, numbers.Real):
+                raise MocppError(f"setting {f.name} must be a number, got {value!r}")
             if not math.isfinite(float(value)):
                 raise MocppError(f"setting {f.name} must be a finite number, got {value!r}")
+            if f.type in ("int", int):
+                if not isinstance(value, numbers.Integral) and not float(value).is_integer():
+                    raise MocppError(f"setting {f.name} must be a whole number, got {value!r}")
+                object.__setattr__(self, f.name, int(value))
+            else:
+                object.__setattr__(self, f.name, float(value))  # plain floats: JSON-ready
             low, high = f.metadata.get("low"), f.metadata.get("high")
             if low is not None and value < low or high is not None and value > high:
                 raise MocppError(f"setting {f.name}={value} is outside [{low}, {high}]")

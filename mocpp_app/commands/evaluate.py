@@ -64,8 +64,8 @@ def _recorded(doc: dict, source: str) -> tuple[dict | None, dict | None]:
 def run(args) -> int:
     source = show_path(args.plan)
     doc = read_json(args.plan, "plan file")
-    points = waypoints_from_json(doc, source)
     structure, settings = _recorded(doc, source)
+    points = waypoints_from_json(doc, source)
     notes = []  # printed once the plan is scored: a refusal stays one line
     if args.structure is None:
         name = (structure or {}).get("name")

@@ -83,8 +83,8 @@ def execute(
     and the complete run at the end (always a valid mocpp-run/1 document). A session write that
     fails never stops the run: `warn` (default: a line on stderr) is told once, the run goes on,
     and the run file records the failure under extra.session_error.
-    An empty candidate grid is refused before the run; a finished (not cancelled) run that
-    returns no plan at all is an error (MocppError), not a success.
+    An empty candidate grid is refused before the run; a run that returns no plan at all is an
+    error (MocppError), not a success, unless it was cancelled (Stop, a signal).
     """
     from mocpp_app.analysis.hypervolume import reference_point
 
@@ -125,9 +125,9 @@ def execute(
         save_session(run)
         if session_error:
             run["extra"] = {**run.get("extra", {}), "session_error": session_error[0]}
-    if not result.plans and not result.cancelled:
+    if not result.plans and not termination.cancel.is_set():  # a time limit is no excuse
         raise MocppError(
-            f"{planner_name} returned no plan on {problem.structure.name} "
-            f"(grid of {problem.grid.count} candidate waypoints); nothing to write"
+            f"{planner_name} returned no plan on {problem.structure.name} (grid of "
+            f"{problem.grid.count} candidate waypoints); nothing to write (raise --max-seconds?)"
         )
     return result, run

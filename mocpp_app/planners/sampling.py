@@ -545,7 +545,8 @@ class SamplingPlanner(Planner):
                 raise MocppError("start must be three numbers x,y,z")
             q = np.array(params["start"], dtype=np.float64)
             if not valid_positions(problem, q[None])[0]:
-                raise MocppError(f"start {tuple(q)} is below the base, inside or within the safety buffer")
+                at = ", ".join(f"{v:g}" for v in q)
+                raise MocppError(f"start ({at}) is below the base, inside or within the safety buffer")
             starts = [q]
         else:
             starts = [None] * int(params["starts"])
