@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -19,6 +21,60 @@ BUNDLED = {"sphere": "sphere.ply", "ssiv": "ssiv.ply", "manifold": "manifold.ply
 MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf")
 MAX_UPLOAD_BYTES = 64 * 1024 * 1024
 
+# The file's length unit, in metres: vertices are scaled to metres when the mesh is loaded.
+UNITS = {"m": 1.0, "mm": 1e-3, "cm": 1e-2, "in": 0.0254, "ft": 0.3048}
+# Rotations taking the file's up axis to +z (rows: the new x, y, z axes in file coordinates). All are
+# proper rotations, so triangle winding (which side is outside) is kept. "y" is the glTF/CAD
+# convention: (x, y, z) -> (x, -z, y).
+UP_AXES = {
+    "z": ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
+    "y": ((1, 0, 0), (0, 0, -1), (0, 1, 0)),
+    "x": ((0, 1, 0), (0, 0, 1), (1, 0, 0)),
+    "-z": ((1, 0, 0), (0, -1, 0), (0, 0, -1)),
+    "-y": ((1, 0, 0), (0, 0, 1), (0, -1, 0)),
+    "-x": ((0, 1, 0), (0, 0, -1), (-1, 0, 0)),
+}
+# Scale rules (after --units), documented in the README: a longest side over SUSPECT_SIDE metres is
+# very likely not metres (a warning names --units); over MAX_SIDE it is refused, as are coordinates
+# so far from the origin (relative to the size) that 32-bit rendering and ray casting would blur the
+# mesh by more than a thousandth of its size.
+SUSPECT_SIDE = 500.0
+MAX_SIDE = 1e6
+FLOAT32_BLUR = 1e-3
+
+
+def _bodies(
+    vertices: np.ndarray, faces: np.ndarray, merge: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(body label per face, closed per body, signed volume per body). A body is a set of faces
+    connected through shared edges; it is closed when each of its directed edges appears exactly once
+    and its reverse exactly once in the whole mesh (watertight, consistently wound, manifold).
+    `merge` merges coincident vertices first (a triangle soup, as STL stores it)."""
+    if merge:
+        mesh = trimesh.Trimesh(vertices, faces, process=True, validate=False)
+        if len(mesh.faces) != len(faces):
+            return np.zeros(len(faces), dtype=np.int64), np.zeros(1, dtype=bool), np.zeros(1)
+        verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces, dtype=np.int64)
+    else:
+        mesh = trimesh.Trimesh(vertices, faces, process=False, validate=False)
+        verts = vertices
+    body = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(faces))
+    n_v = np.int64(len(verts))
+    a, b = faces.ravel(), np.roll(faces, -1, axis=1).ravel()  # directed edges v0v1, v1v2, v2v0
+    key, rev = a * n_v + b, b * n_v + a
+    uniq, counts = np.unique(key, return_counts=True)
+
+    def count_of(k: np.ndarray) -> np.ndarray:
+        i = np.minimum(np.searchsorted(uniq, k), len(uniq) - 1)
+        return np.where(uniq[i] == k, counts[i], 0)
+
+    bad_face = ((count_of(key) != 1) | (count_of(rev) != 1)).reshape(-1, 3).any(axis=1)
+    n_bodies = int(body.max()) + 1
+    closed = np.bincount(body, weights=bad_face, minlength=n_bodies) == 0
+    tri = verts[faces] - 0.5 * (verts.min(axis=0) + verts.max(axis=0))  # centred: better precision
+    signed = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
+    return body, closed, np.bincount(body, weights=signed, minlength=n_bodies)
+
 
 def closed_outward(vertices: np.ndarray, faces: np.ndarray) -> bool:
     """True if every body of the mesh is a closed surface wound consistently with outward normals.
@@ -27,20 +83,47 @@ def closed_outward(vertices: np.ndarray, faces: np.ndarray) -> bool:
     a back face, so renderers may cull back faces without changing what is seen. Tried on the faces
     as indexed (bodies that touch keep their own vertices) and, failing that, with coincident
     vertices merged (a triangle soup, as STL stores it)."""
+    if len(faces) == 0:
+        return False
     for merge in (False, True):
-        mesh = trimesh.Trimesh(vertices, faces, process=merge, validate=False)
-        if len(mesh.faces) == 0 or not (mesh.is_watertight and mesh.is_winding_consistent):
-            continue
-        body = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
-        tri = mesh.triangles
-        signed_volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
-        return bool((np.bincount(body, weights=signed_volume) > 0).all())
+        _, closed, volume = _bodies(vertices, faces, merge)
+        if closed.all():
+            return bool((volume > 0).all())
     return False
+
+
+def orient_outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """Faces with every closed, consistently wound body of negative signed volume (inside out:
+    normals pointing in) reversed, and how many bodies were flipped. Without this, points inside such
+    a body count as outside it (free space), and its inner side is what the cameras are said to see.
+    Open bodies have no inside and are left as they are."""
+    faces, flipped, _ = _orient(vertices, faces)
+    return faces, flipped
+
+
+def _orient(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int, bool]:
+    """orient_outward, plus closed_outward of the result (found on the way)."""
+    faces = faces.copy()
+    flipped = 0
+    for merge in (False, True):
+        body, closed, volume = _bodies(vertices, faces, merge)
+        flip = closed & (volume < 0)
+        if flip.any():
+            rows = flip[body]
+            faces[rows] = faces[rows][:, ::-1]
+            flipped += int(flip.sum())
+        if closed.all():  # every body settled: merging vertices would find nothing new
+            return faces, flipped, bool((np.where(flip, -volume, volume) > 0).all())
+    return faces, flipped, False
 
 
 @dataclass(frozen=True, eq=False)
 class Structure:
-    """A validated triangle mesh (z up, metres) with the derived quantities the model uses."""
+    """A validated triangle mesh (z up, metres) with the derived quantities the model uses.
+
+    `units` and `up_axis` say how the file was read (scaled from `units` to metres, rotated so that
+    its `up_axis` is +z); `sha256` stays the hash of the file's bytes. `notes` are the one-line
+    messages about what loading found and did (flipped bodies, a size that looks like mm)."""
 
     name: str
     vertices: np.ndarray  # (V, 3) float64
@@ -48,6 +131,10 @@ class Structure:
     sha256: str
     dropped_degenerate: int = 0
     source: str = ""
+    units: str = "m"
+    up_axis: str = "z"
+    flipped_bodies: int = 0
+    notes: tuple[str, ...] = ()
 
     @cached_property
     def mesh(self) -> trimesh.Trimesh:
@@ -93,45 +180,117 @@ class Structure:
         return float(self.extents.max())
 
     def describe(self) -> dict[str, Any]:
-        """The run file's "structure" block."""
+        """The run file's "structure" block (how the file was read: units and up axis included)."""
         return {
             "name": self.name,
             "triangles": self.triangles,
             "area": round(self.area, 4),
             "extents": [round(float(x), 4) for x in self.extents],
             "sha256": self.sha256,
+            "units": self.units,
+            "up_axis": self.up_axis,
         }
+
+
+def unit_hint(structure: Structure) -> str | None:
+    """The unit the file is probably in when it was read as metres and looks too big for that
+    (longest side over SUSPECT_SIDE m): "mm", the CAD default, when that gives a plausible size; else
+    None (also when the user named a unit). For the workbench's upload panel and the CLI warning."""
+    side = structure.longest_side
+    if structure.units != "m" or side <= SUSPECT_SIDE:
+        return None
+    return "mm" if side * UNITS["mm"] <= SUSPECT_SIDE else None
+
+
+def _scale_note(structure: Structure, label: str) -> str | None:
+    side = structure.longest_side
+    if structure.units != "m" or side <= SUSPECT_SIDE:
+        return None
+    hint = unit_hint(structure)
+    if hint is None:
+        return f"warning: {label}: longest side {side:.6g} m; if the file is not in metres give --units"
+    return (
+        f"warning: {label}: longest side {side:.6g} m is very likely not metres; if the file is in"
+        f" millimetres give --units {hint} ({side * UNITS[hint]:.6g} m; cm, in and ft also work)"
+    )
+
+
+def check_units(units: str, up_axis: str) -> None:
+    if units not in UNITS:
+        raise MocppError(f"unknown units {units!r}; use one of {', '.join(UNITS)}")
+    if up_axis not in UP_AXES:
+        raise MocppError(f"unknown up axis {up_axis!r}; use one of {', '.join(UP_AXES)}")
+
+
+def check_scale(vertices: np.ndarray, label: str) -> None:
+    """Refuse sizes no inspection plan makes sense for (see MAX_SIDE and FLOAT32_BLUR), in one line."""
+    side = float(np.ptp(vertices, axis=0).max())
+    if side > MAX_SIDE:
+        raise MocppError(
+            f"{label}: longest side {side:.3g} m is over {MAX_SIDE:.0f} m; if the file is not in metres"
+            " give its unit with --units (mm, cm, in, ft)"
+        )
+    reach = float(np.abs(vertices).max())
+    blur = reach * 2.0**-23  # spacing of 32-bit floats at the farthest coordinate
+    if blur > FLOAT32_BLUR * side:
+        raise MocppError(
+            f"{label}: coordinates reach {reach:.3g} m from the origin, {reach / side:.3g} times the"
+            f" structure's size, so 32-bit rendering would blur it by {blur:.3g} m; move the mesh near"
+            " the origin"
+        )
 
 
 def bundled_names() -> list[str]:
     return list(BUNDLED)
 
 
-def load_structure(name_or_path: str | Path) -> Structure:
-    """A bundled structure by name, or a mesh file by path; MocppError with one line on bad input."""
+def load_structure(
+    name_or_path: str | Path,
+    units: str = "m",
+    up_axis: str = "z",
+    warn: Callable[[str], None] | None = None,
+) -> Structure:
+    """A bundled structure by name, or a mesh file by path; MocppError with one line on bad input.
+    `units` is the file's length unit and `up_axis` its up direction; `warn` receives each note."""
     key = str(name_or_path)
+    check_units(units, up_axis)
     if key in BUNDLED:
         path = ASSETS / BUNDLED[key]
         if not path.is_file():
             raise MocppError(f"bundled structure {key!r} is missing its mesh file {path}")
-        return structure_from_bytes(path.read_bytes(), path.name, name=key, source=str(path))
-    path = Path(key)
-    if path.suffix.lower() not in MESH_SUFFIXES:
-        if not path.exists():
-            known = ", ".join(BUNDLED)
-            raise MocppError(f"unknown structure {key!r}: give one of {known} or a mesh file path")
-        raise MocppError(f"{key}: unsupported mesh type; use one of {', '.join(MESH_SUFFIXES)}")
-    if not path.is_file():
-        raise MocppError(f"{key}: no such mesh file")
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise MocppError(f"{key}: cannot read mesh file ({exc.strerror})") from None
-    return structure_from_bytes(data, path.name, name=path.stem, source=str(path))
+        s = structure_from_bytes(path.read_bytes(), path.name, key, str(path), units, up_axis)
+    else:
+        path = Path(key)
+        if path.suffix.lower() not in MESH_SUFFIXES:
+            if not path.exists():
+                known = ", ".join(BUNDLED)
+                raise MocppError(f"unknown structure {key!r}: give one of {known} or a mesh file path")
+            raise MocppError(f"{key}: unsupported mesh type; use one of {', '.join(MESH_SUFFIXES)}")
+        if not path.is_file():
+            raise MocppError(f"{key}: no such mesh file")
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise MocppError(f"{key}: cannot read mesh file ({exc.strerror})") from None
+        s = structure_from_bytes(data, path.name, path.stem, str(path), units, up_axis)
+    for line in s.notes if warn is not None else ():
+        warn(line)
+    return s
 
 
-def structure_from_bytes(data: bytes, filename: str, name: str | None = None, source: str = "") -> Structure:
-    """Parse and validate mesh bytes (a file or an upload); a multi-part scene is merged into one mesh."""
+def structure_from_bytes(
+    data: bytes,
+    filename: str,
+    name: str | None = None,
+    source: str = "",
+    units: str = "m",
+    up_axis: str = "z",
+) -> Structure:
+    """Parse and validate mesh bytes (a file or an upload); a multi-part scene is merged into one mesh.
+
+    Vertices are scaled from `units` to metres and rotated so `up_axis` is +z; zero-area triangles
+    (and vertices no triangle uses) are dropped; closed bodies wound inside out are flipped."""
+    check_units(units, up_axis)
     suffix = Path(filename).suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise MocppError(f"{filename}: unsupported mesh type; use one of {', '.join(MESH_SUFFIXES)}")
@@ -154,17 +313,48 @@ def structure_from_bytes(data: bytes, filename: str, name: str | None = None, so
         raise MocppError(f"{filename}: the mesh has NaN or infinite vertex coordinates")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise MocppError(f"{filename}: faces refer to vertices that do not exist")
+    if units != "m":
+        vertices = vertices * UNITS[units]
+    if up_axis != "z":
+        vertices = vertices @ np.array(UP_AXES[up_axis], dtype=np.float64).T
+    if not np.isfinite(vertices).all():
+        raise MocppError(f"{filename}: vertex coordinates overflow when scaled to metres")
     tri = vertices[faces]
-    areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    keep = areas > 1e-12 * max(1.0, float(np.ptp(vertices, axis=0).max()) ** 2)
+    edges = np.roll(tri, -1, axis=1) - tri
+    areas = 0.5 * np.linalg.norm(np.cross(edges[:, 0], -edges[:, 2]), axis=1)
+    # Zero area relative to the triangle's own size: one huge needle does not make the rest "zero".
+    longest = np.linalg.norm(edges, axis=2).max(axis=1)
+    keep = areas > 1e-12 * np.maximum(1.0, longest) ** 2
     faces = faces[keep]
     if len(faces) == 0:
         raise MocppError(f"{filename}: every triangle has zero area")
-    return Structure(
+    used = np.unique(faces)
+    if len(used) < len(vertices):  # unused vertices would stretch the bounding box (and the grid)
+        remap = np.full(len(vertices), -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        vertices, faces = vertices[used], remap[faces]
+    check_scale(vertices, filename)
+    faces, flipped, outward = _orient(vertices, faces)
+    s = Structure(
         name=name or Path(filename).stem,
         vertices=vertices,
         faces=faces,
         sha256=hashlib.sha256(data).hexdigest(),
         dropped_degenerate=int((~keep).sum()),
         source=source or filename,
+        units=units,
+        up_axis=up_axis,
+        flipped_bodies=flipped,
     )
+    s.__dict__["closed_outward"] = outward  # the cached property, already known
+    notes = []
+    if flipped:
+        notes.append(f"flipped {flipped} inside-out closed bod{'y' if flipped == 1 else 'ies'} of {filename}")
+    scale = _scale_note(s, filename)
+    if scale:
+        notes.append(scale)
+    if not notes:
+        return s
+    out = dataclasses.replace(s, notes=tuple(notes))
+    out.__dict__["closed_outward"] = outward
+    return out
