@@ -32,13 +32,13 @@ def add_structure_option(parser: argparse.ArgumentParser, required: bool = True)
 
     parser.add_argument(
         "--units",
-        default="m",
+        default=None,
         choices=list(UNITS),
         help="the mesh file's length unit, scaled to metres when loaded (default m; CAD files are often mm)",
     )
     parser.add_argument(
         "--up-axis",
-        default="z",
+        default=None,
         choices=list(UP_AXES),
         metavar="{" + ",".join(UP_AXES) + "}",
         help="the mesh file's up axis, rotated to +z when loaded (default z; glTF, many CAD and"
@@ -106,7 +106,10 @@ def problem_from_args(
     from mocpp_app.problem import InspectionProblem
 
     structure = load_structure(
-        args.structure, getattr(args, "units", "m"), getattr(args, "up_axis", "z"), lambda m: note(args, m)
+        args.structure,
+        getattr(args, "units", None) or "m",  # None: not given (a file's recorded unit may fill it)
+        getattr(args, "up_axis", None) or "z",
+        lambda m: note(args, m),
     )
     if structure.dropped_degenerate:
         note(args, f"dropped {structure.dropped_degenerate} zero-area triangles from {args.structure}")
