@@ -301,9 +301,12 @@ def test_compare_two_runs_and_inspect_the_second(page, bench):
     first = bench.state.latest_run()
     bench.planner_dd.value = "circling"
     page.get_by_role("tab", name="Run").click()
-    page.get_by_role("button", name="Start").click()
+    before = len(bench.state.runs)
+    page.get_by_role("button", name="Start").dblclick()  # a double click starts one run
     wait(lambda: bench.state.latest_run() is not first, timeout=10)
     second = bench.state.latest_run()
+    time.sleep(2.0)
+    assert len(bench.state.runs) == before + 1
     wait(lambda: not second.active, timeout=120)
     assert second.status == "finished", second.error
     page.get_by_role("tab", name="Structure").click()
@@ -339,3 +342,20 @@ def test_bad_upload_shows_error_and_server_keeps_serving(page, bench, tmp_path):
     open_page(page, bench)
     assert page.get_by_text("broken.stl:", exact=False).count() >= 1  # the error is server state too
     assert page.get_by_text(f"{bench.state.problem.grid.count} waypoints").count() >= 1
+
+
+def test_upload_over_the_limit_is_refused_at_once(page, bench, tmp_path):
+    big = tmp_path / "big.stl"
+    big.write_bytes(b"solid big\n" + b"x" * 200_000)
+    limit = bench.filter.max_upload_bytes
+    bench.filter.max_upload_bytes = 100_000  # this test's limit: the real one is 64 MiB
+    try:
+        page.get_by_role("tab", name="Structure").click()
+        page.locator("input[type=file]").first.set_input_files(str(big))
+        page.get_by_text("refused before transfer", exact=False).first.wait_for()
+        assert bench.server.gui._current_file_upload_states == {}
+        button = page.get_by_role("button", name="Upload mesh")
+        page.wait_for_function("(b) => !b.disabled", arg=button.element_handle())  # usable again
+    finally:
+        bench.filter.max_upload_bytes = limit
+    assert bench.state.structure.name == "sphere"

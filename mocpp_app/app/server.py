@@ -102,6 +102,7 @@ class Workbench:
         self.host, self.port = host, self.server.get_port()
         if strict_port and port != 0 and self.port != port:
             self.server.stop()
+            self.state.close()
             raise MocppError(
                 f"port {port} on {host} is already in use; choose another with --port (0 = any free port)"
             )
