@@ -165,6 +165,8 @@ def check_output_file(path: str | Path, label: str = "--out") -> Path:
         raise MocppError(f"{label}: {shown} is a folder; give a file name")
     if p.exists() and not p.is_file():
         raise MocppError(f"{label}: {shown} is not a regular file")
+    if len(p.name.encode(errors="surrogateescape")) > 200:
+        raise MocppError(f"{label}: the file name is too long (over 200 bytes)")
     _probe_dir(p.parent if str(p.parent) else Path("."), label)
     return p
 
@@ -277,7 +279,9 @@ class _Checker:
         if not _is_num(v):
             raise self.fail(field, f"must be a finite number, got {_short(v)}")
         if low is not None and v < low or high is not None and v > high:
-            raise self.fail(field, f"must lie in [{low}, {high}], got {v}")
+            span = f"lie in [{low:g}, {high:g}]" if high is not None and low is not None else None
+            span = span or (f"be at least {low:g}" if low is not None else f"be at most {high:g}")
+            raise self.fail(field, f"must {span}, got {v}")
         return v
 
     def integer(
@@ -479,7 +483,7 @@ def validate_plan_file(doc: Any, source: str | Path = "plan file") -> dict[str, 
     c.num(doc, "coverage_score", '"coverage_score"', 0.0, 1.0)
     c.num(doc, "energy", '"energy"', low=0.0)
     c.integer(doc, "collisions", '"collisions"', low=0)
-    pts = c.points(doc.get("waypoints"), '"waypoints"')
+    pts = c.points(doc.get("waypoints"), "waypoints")
     edges = doc.get("edges")
     if not isinstance(edges, list) or len(edges) != len(pts) - 1:
         raise c.fail('"edges"', f"must list {len(pts) - 1} edges (one per pair of waypoints)")
