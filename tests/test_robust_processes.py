@@ -47,7 +47,7 @@ def workers_of(proc: psutil.Process) -> list[psutil.Process]:
     return out
 
 
-def wait_for_busy_workers(proc: psutil.Process, count: int = 2, cpu_s: float = 0.3, timeout: float = 90):
+def wait_for_busy_workers(proc: psutil.Process, count: int = 2, cpu_s: float = 0.3, timeout: float = 60):
     """Wait until `count` workers have started (their parent-watch thread runs: 2+ threads) and one
     of them has since worked `cpu_s` CPU seconds (rendering)."""
     end = time.monotonic() + timeout
@@ -316,7 +316,7 @@ STOPS = [
 @pytest.mark.parametrize(("name", "signum", "group"), STOPS, ids=[s[0] for s in STOPS])
 def test_plan_stopped_by_a_signal_leaves_no_process(tmp_path, name, signum, group):
     out = tmp_path / "run.json"
-    proc = popen(plan_cmd(out, 100000, 64, 2, "--no-seeded"), tmp_path)
+    proc = popen(plan_cmd(out, 100000, 64, 2, "--no-seeded", "--pop-size", "8"), tmp_path)
     parent = psutil.Process(proc.pid)
     wait_for_busy_workers(parent)
     tree = parent.children(recursive=True)
@@ -349,7 +349,7 @@ BENCH_SCRIPT = textwrap.dedent(
         try:
             while bench.state.grid_status != "ready":
                 time.sleep(0.05)
-            bench.state.start_run("nsga2", {"pop_size": 20, "generations": 100000}, 0)
+            bench.state.start_run("nsga2", {"pop_size": 8, "seeded": False, "generations": 100000}, 0)
             print("run started", flush=True)
             while True:
                 time.sleep(3600)

@@ -200,7 +200,10 @@ def describe_exit(procs: list) -> str:
 
 
 def _say(message: str) -> None:
-    print(f"mocpp: {message}", file=sys.stderr, flush=True)
+    """One line on stderr; through tqdm, so a progress bar there is redrawn below it, not cut."""
+    from tqdm import tqdm
+
+    tqdm.write(f"mocpp: {message}", file=sys.stderr)
 
 
 _LIVE: weakref.WeakSet = weakref.WeakSet()
