@@ -225,7 +225,8 @@ class MeshDistance:
         b = np.asarray(b, dtype=np.float64).reshape(-1, 3)
         if len(a) == 0:
             return np.zeros(0, dtype=bool)
-        lengths = np.linalg.norm(b - a, axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            lengths = np.linalg.norm(b - a, axis=1)
         if not (np.isfinite(lengths).all() and lengths.max() <= MAX_SEGMENT):
             raise MocppError(f"a path edge is longer than {MAX_SEGMENT:g} m (or not finite): cannot test it")
         counts = np.maximum(2, np.ceil(lengths / step).astype(np.int64) + 1)
