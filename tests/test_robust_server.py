@@ -459,7 +459,7 @@ def test_upload_units_and_up_axis(bench):
         upload(conn, bench, "cad.stl", _stl(4000.0))  # a CAD cube in millimetres
         wait(lambda: bench.state.structure.name == "cad", timeout=30)
         assert max(bench.state.structure.extents) == pytest.approx(4.0)
-        assert "read in mm" in bench.structure_md.content
+        wait(lambda: "read in mm" in bench.structure_md.content, timeout=10)
         update(conn, bench.units_dd, "cm")  # re-read the kept upload with other units
         wait(lambda: max(bench.state.structure.extents) == pytest.approx(40.0), timeout=30)
         bench._load(bench._structure_by_label("sphere"))
