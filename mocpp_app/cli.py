@@ -116,7 +116,10 @@ def main(argv: list[str] | None = None) -> int:
     signals = CancelOnSignal().__enter__()
     try:
         parser = build_parser()
-        args = parser.parse_args(argv)
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit as exc:  # a usage mistake (one line printed, 2) or --help / --version (0)
+            return exc.code if isinstance(exc.code, int) else 2
         try:
             with prepare_outputs(args):
                 return int(args.func(args) or 0)

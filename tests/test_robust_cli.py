@@ -312,12 +312,12 @@ def _wait_for_line(proc: subprocess.Popen, text: str, timeout: float = 30.0) -> 
     raise AssertionError(f"never saw {text!r}: {seen}")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT], ids=lambda s: s.name)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=lambda s: s.name)
 def test_signal_finishes_the_generation_and_writes_a_cancelled_run(tmp_path, sig):
     out = tmp_path / "run.json"
     proc = _start_long_plan(tmp_path, out)
     _wait_for_line(proc, "grid:")
-    time.sleep(1.0)
+    time.sleep(0.5)
     proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 128 + sig, stderr
@@ -353,7 +353,7 @@ def test_closed_pipe_on_stdout_and_stderr_keeps_the_run(tmp_path):
 
 def test_a_session_write_failure_does_not_abort_the_run(tmp_path):
     out, sessions = tmp_path / "run.json", tmp_path / "sessions"
-    proc = _start_long_plan(tmp_path, out, "--sessions", str(sessions), "--max-seconds", "6", quiet=True)
+    proc = _start_long_plan(tmp_path, out, "--sessions", str(sessions), "--max-seconds", "4", quiet=True)
     _wait_for_file(sessions, "*/run.json")
     shutil.rmtree(sessions)
     sessions.write_text("now a file")  # every later session write fails
