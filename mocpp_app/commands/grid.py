@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
-from mocpp_app.commands.common import add_settings_options, add_structure_option, emit_json, problem_from_args
+from mocpp_app.commands.common import (
+    add_settings_options,
+    add_structure_option,
+    emit_json,
+    note,
+    problem_from_args,
+)
 
 
 def register(sub) -> None:
@@ -21,17 +27,18 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    problem = problem_from_args(args, workers=None if args.reachable else 1)
-    data = problem.grid.describe()
-    if args.reachable:
-        from mocpp_app.geometry.reachable import reachable_coverage
+    with problem_from_args(args, workers=None if args.reachable else 1) as problem:
+        data = problem.grid.describe()
+        if args.reachable:
+            from mocpp_app.geometry.reachable import reachable_coverage
 
-        fraction, mask = reachable_coverage(problem)
-        data["reachable_coverage"] = round(fraction, 6)
-        data["unreachable_triangles"] = int((~mask).sum())
-        data["unreachable_area"] = round(float(problem.face_areas[~mask].sum()), 4)
-        problem.close()
-    if args.out:
-        data["points"] = [[round(float(v), 4) for v in p] for p in problem.grid.points]
+            fraction, mask = reachable_coverage(problem)
+            data["reachable_coverage"] = round(fraction, 6)
+            data["unreachable_triangles"] = int((~mask).sum())
+            data["unreachable_area"] = round(float(problem.face_areas[~mask].sum()), 4)
+        if args.out:
+            data["points"] = [[round(float(v), 4) for v in p] for p in problem.grid.points]
     emit_json(args, data)
+    if data["count"] < 2:
+        note(args, "warning: the candidate grid is empty; no planner but sampling can run (lower --buffer)")
     return 0
