@@ -119,31 +119,29 @@ MIN_FREE_BYTES = 1024 * 1024
 
 
 def _probe_dir(folder: Path, label: str) -> None:
-    """Create the folder (and parents) if needed and prove a file can be made in it."""
+    """Prove a file can be made in `folder`, or in its nearest existing ancestor when the folder
+    does not exist yet (it is created at the write; nothing is created by the check)."""
     shown = show_path(folder)
-    probe_from = folder
-    while not probe_from.exists():
-        if probe_from.is_symlink():
-            raise MocppError(f"{label}: {shown} is a broken link")
-        probe_from = probe_from.parent
-    if not probe_from.is_dir():
-        raise MocppError(f"{label}: {show_path(probe_from)} is a file, not a folder")
+    existing = folder
+    while not existing.exists():
+        if existing.is_symlink():
+            raise MocppError(f"{label}: {show_path(existing)} is a broken link")
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    if not existing.is_dir():
+        raise MocppError(f"{label}: {show_path(existing)} is a file, not a folder")
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise MocppError(f"{label}: cannot create the folder {shown} ({exc.strerror or exc})") from None
-    if not folder.is_dir():
-        raise MocppError(f"{label}: {shown} is not a folder")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=".mocpp-probe-", dir=folder)
+        fd, tmp = tempfile.mkstemp(prefix=".mocpp-probe-", dir=existing)
         os.close(fd)
         os.unlink(tmp)
     except OSError as exc:
-        raise MocppError(f"{label}: cannot write in {shown} ({exc.strerror or exc})") from None
+        where = shown if existing == folder else f"{show_path(existing)} (to create {shown})"
+        raise MocppError(f"{label}: cannot write in {where} ({exc.strerror or exc})") from None
     try:
-        st = os.statvfs(folder)
+        st = os.statvfs(existing)
         if st.f_bavail * st.f_frsize < MIN_FREE_BYTES:
-            raise MocppError(f"{label}: no space left in {shown}")
+            raise MocppError(f"{label}: no space left in {show_path(existing)}")
     except OSError:
         pass
 

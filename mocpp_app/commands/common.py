@@ -65,6 +65,16 @@ def add_settings_options(parser: argparse.ArgumentParser) -> None:
         help="coverage engine: raster (OpenGL ID buffers; raster:MODE fixes how frames are marked) or"
         " embree (ray casting)",
     )
+    # The planning proxy (geometry/proxy.py); scores written to files are always the full mesh's.
+    group.add_argument(
+        "--decimate",
+        type=int_at_least(100),
+        default=None,
+        metavar="N",
+        help="plan on a decimated proxy of about N triangles, scored on the full mesh at the end"
+        " (default: a 100000-triangle proxy for meshes over 200000 triangles)",
+    )
+    group.add_argument("--no-decimate", action="store_true", help="plan on the full mesh whatever its size")
     group.add_argument(
         "--workers",
         type=int_at_least(1),
@@ -117,7 +127,16 @@ def problem_from_args(
     if n < 1:
         raise MocppError(f"--workers must be at least 1, got {n}")
     settings = settings_from_args(args, base_settings)
-    return InspectionProblem(structure, settings, engine=args.engine, workers=n)
+    proxy = None
+    if getattr(args, "use_proxy", False):  # commands that plan set this (set_defaults(use_proxy=True))
+        from mocpp_app.geometry.proxy import planning_proxy
+
+        proxy, message = planning_proxy(
+            structure, getattr(args, "decimate", None), getattr(args, "no_decimate", False)
+        )
+        if message:
+            note(args, message)
+    return InspectionProblem(structure, settings, engine=args.engine, workers=n, proxy=proxy)
 
 
 def add_planner_params(parser: argparse.ArgumentParser, planners: dict[str, type]) -> None:
@@ -242,10 +261,20 @@ class OutputLock:
         self.path = out / ".mocpp.lock" if kind == "dir" else out.with_name(out.name + ".lock")
         self.out = out
         self.fd: int | None = None
+        self._made: list[Path] = []
 
     def acquire(self) -> None:
         from mocpp_app.runs import show_path
 
+        self._made = []  # folders made for the lock, removed again if still empty at release
+        folder = self.path.parent
+        while not folder.exists() and folder.parent != folder:
+            self._made.append(folder)
+            folder = folder.parent
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise MocppError(f"cannot create {show_path(self.path.parent)} ({exc.strerror or exc})") from None
         while True:
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -284,6 +313,11 @@ class OutputLock:
         with contextlib.suppress(OSError):
             os.close(self.fd)
         self.fd = None
+        for folder in self._made:  # innermost first; a folder holding the output stays
+            try:
+                folder.rmdir()
+            except OSError:
+                break
 
     def __enter__(self) -> OutputLock:
         self.acquire()
