@@ -1,11 +1,15 @@
-"""Build the three test structures for the inspection planner and write them as binary PLY.
+"""Build the test structures for the inspection planner and write them as binary PLY.
 
-Run with ``python assets/make_structures.py``. The script is fully deterministic (no randomness).
+Run with ``python assets/make_structures.py [NAME ...]`` (all of them without names). The script is
+fully deterministic (no randomness).
 Units are metres, z is up, every structure stands on z = 0 and is centred at x = y = 0.
 
 * ``sphere.ply``   - UV sphere, radius 10 m, exactly 960 triangles.
 * ``ssiv.ply``     - subsea isolation valve stand-in, about 4 x 3.2 x 2.6 m.
 * ``manifold.ply`` - subsea manifold, about 117 x 17 x 11 m.
+* ``statue.ply``   - dense, compact, open statue-like relief, about 2.6 x 2.6 x 3.2 m, 80,128 triangles.
+* ``make_scan(n)`` - a photogrammetry-scale open scan (>= 2M triangles), not written here: the
+  benchmarks build it when they need it (``mocpp bench coverage --scan N``).
 
 Parts are simply concatenated (no booleans), so they overlap and touch each other. That is on purpose:
 the planner must cope with surfaces no outside camera can see (plate undersides on the seabed, pipe
@@ -249,6 +253,56 @@ def make_manifold():
 
 
 # ----------------------------------------------------------------------------------------------------------
+# dense, open meshes: a statue-like relief (bundled) and a photogrammetry-scale scan (made at bench time)
+# ----------------------------------------------------------------------------------------------------------
+def relief_dome(n_around, n_rows, radius, height, detail, seed_phase=0.0):
+    """An open, dome-topped surface of revolution (no bottom: open like a scan), its radius and height
+    displaced by sums of sines, so it folds over itself (overhangs, hollows that hide other parts).
+
+    ``n_around`` x ``n_rows`` vertex grid plus one pole: 2 * n_around * (n_rows - 1) + n_around
+    triangles, all vectorised (a 5M-triangle mesh builds in seconds). ``detail`` scales the bump size;
+    ``seed_phase`` shifts every sine (a different but equally deterministic surface)."""
+    u = np.arange(n_around) * (2 * np.pi / n_around)
+    v = np.linspace(0.0, 1.0, n_rows + 1)[:-1]  # the last row (v = 1) is the pole
+    uu, vv = np.meshgrid(u, v)  # (n_rows, n_around)
+    ph = seed_phase
+    bumps = (
+        0.18 * np.sin(3 * uu + 5 * np.pi * vv + ph)
+        + 0.10 * np.sin(7 * uu - 9 * np.pi * vv + 2 * ph)
+        + 0.05 * np.sin(17 * uu + 23 * np.pi * vv + 3 * ph) * np.cos(11 * uu)
+        + 0.025 * np.sin(41 * uu + 53 * np.pi * vv) * np.sin(29 * np.pi * vv + ph)
+    ) * detail
+    neck = 1.0 - 0.35 * np.exp(-(((vv - 0.62) / 0.08) ** 2))  # a waist: the part above overhangs it
+    r = radius * np.sin(np.pi / 2 * (1.0 - vv) + 0.25 * vv) ** 0.6 * neck * (1.0 + bumps)
+    z = height * (vv + 0.04 * np.sin(5 * uu + 13 * np.pi * vv + ph) * detail * np.sin(np.pi * vv))
+    verts = np.column_stack((r.ravel() * np.cos(uu.ravel()), r.ravel() * np.sin(uu.ravel()), z.ravel()))
+    verts = np.vstack((verts, [[0.0, 0.0, height]]))
+    i = np.arange(n_rows - 1)[:, None] * n_around
+    j = np.arange(n_around)[None, :]
+    a, b = i + j, i + (j + 1) % n_around
+    c, d = a + n_around, b + n_around
+    quads = np.concatenate((np.stack((a, b, d), -1).reshape(-1, 3), np.stack((a, d, c), -1).reshape(-1, 3)))
+    top = (n_rows - 1) * n_around
+    ring = j.ravel()
+    cap = np.column_stack((top + ring, top + (ring + 1) % n_around, np.full(n_around, len(verts) - 1)))
+    return trimesh.Trimesh(verts, np.vstack((quads, cap)), process=False)
+
+
+def make_statue():
+    """Statue-like relief, about 2.6 x 2.6 x 3.2 m, 80,128 triangles, open at the bottom: dense and
+    compact (every view within the far plane sees all of it), drawn on both sides."""
+    return finish([relief_dome(256, 157, 1.1, 3.2, 1.0)])
+
+
+def make_scan(triangles=2_000_000):
+    """Photogrammetry-scale scan: a folded mound about 40 x 40 x 14 m with about `triangles` triangles
+    (at least 2M for the benchmarks), open at the bottom. Not committed: made when a bench needs it."""
+    n_around = int(round(np.sqrt(triangles / 2.0)))
+    n_rows = max(3, int(round((triangles - n_around) / (2 * n_around))) + 1)
+    return finish([relief_dome(n_around, n_rows, 20.0, 14.0, 0.6, seed_phase=0.7)])
+
+
+# ----------------------------------------------------------------------------------------------------------
 # checks and output
 # ----------------------------------------------------------------------------------------------------------
 STRUCTURES = {
@@ -256,6 +310,7 @@ STRUCTURES = {
     "sphere": (make_sphere, (960, 960), (20.0, 20.0, 20.0), 0.01),
     "ssiv": (make_ssiv, (20_000, 30_000), (4.0, 3.2, 2.6), 0.10),
     "manifold": (make_manifold, (80_000, 100_000), (117.0, 17.0, 11.0), 0.10),
+    "statue": (make_statue, (80_128, 80_128), (2.83, 2.85, 3.2), 0.02),
 }
 
 
@@ -287,9 +342,12 @@ def embree_check(meshes):
     print("embree check ok")
 
 
-def main():
+def main(names=None):
+    """Build and write every structure, or only those named on the command line."""
     meshes = {}
     for name, (build, n_range, target, tol) in STRUCTURES.items():
+        if names and name not in names:
+            continue
         mesh = build()
         check(name, mesh, n_range, target, tol)
         path = OUT_DIR / f"{name}.ply"
@@ -303,4 +361,6 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    main(sys.argv[1:])

@@ -72,14 +72,22 @@ class InspectionProblem:
         engine: str = "auto",
         workers: int = 1,
         cache_bytes: int = 2 * 1024**3,
+        proxy: Structure | None = None,
     ) -> None:
+        """`proxy` (geometry/proxy.py): a decimated copy of `structure` that the cameras see instead
+        of it (coverage scores are then the proxy's); grid, distances and collisions stay on
+        `structure`, and `full()` scores plans on it."""
         self.structure = structure
         self.settings = settings or ModelSettings()
         self.cache = EdgeCache(cache_bytes)
+        self.proxy = proxy
+        seen = proxy if proxy is not None else structure
         self.visibility = VisibilityService(
-            structure.vertices, structure.faces, self.settings, structure.centre, engine, workers
+            seen.vertices, seen.faces, self.settings, structure.centre, engine, workers
         )
         self._lock = threading.Lock()
+        self._made = (engine, workers, cache_bytes)
+        self._full: InspectionProblem | None = None
 
     # -- model parts -------------------------------------------------------------------------
     @cached_property
@@ -114,7 +122,43 @@ class InspectionProblem:
 
     @property
     def face_areas(self) -> np.ndarray:
-        return self.structure.face_areas
+        """Areas of the triangles coverage is computed on (the proxy's when there is one)."""
+        return (self.proxy if self.proxy is not None else self.structure).face_areas
+
+    # -- the proxy path (geometry/proxy.py): plan on a decimated mesh, score on the full one ----------
+    def full(self) -> InspectionProblem:
+        """This problem scored on the full mesh (itself when there is no proxy): the same settings,
+        grid and distances (shared, not rebuilt); its own coverage engine and edge cache."""
+        if self.proxy is None:
+            return self
+        if self._full is None:
+            engine, workers, cache_bytes = self._made
+            full = InspectionProblem(self.structure, self.settings, engine, workers, cache_bytes)
+            full.__dict__["distance"] = self.distance  # cached_property values: shared
+            full.__dict__["grid"] = self.grid
+            if "_ray_scene" in self.__dict__:
+                full.__dict__["_ray_scene"] = self.__dict__["_ray_scene"]
+            self._full = full
+        return self._full
+
+    def score_on_full(self, plans: Sequence[Plan]) -> tuple[list[Evaluation], dict[str, Any]]:
+        """Full-mesh scores of plans found on the proxy, and what the proxy got wrong: per plan the
+        coverage score on the full mesh minus the proxy's, and the worst (largest) absolute one.
+        Without a proxy: this problem's scores and an empty report."""
+        full = self.full()
+        scores = full.evaluate_many(plans)
+        if full is self:
+            return scores, {}
+        proxy_scores = self.evaluate_many(plans)
+        diff = [round(f.coverage_score - p.coverage_score, 6) for f, p in zip(scores, proxy_scores)]
+        worst = int(np.argmax(np.abs(diff))) if diff else -1
+        return scores, {
+            "proxy_triangles": self.proxy.triangles,
+            "full_triangles": self.structure.triangles,
+            "coverage_score_full_minus_proxy": diff,
+            "worst_abs_difference": abs(diff[worst]) if diff else 0.0,
+            "worst_plan": worst,
+        }
 
     def describe(self) -> dict[str, Any]:
         return {"structure": self.structure.describe(), "settings": self.settings.to_dict()}
@@ -218,6 +262,8 @@ class InspectionProblem:
 
     def close(self) -> None:
         self.visibility.close()
+        if self._full is not None:
+            self._full.close()
 
     def __enter__(self) -> InspectionProblem:
         return self

@@ -1,23 +1,26 @@
 """Main coverage engine: offscreen OpenGL renders of triangle IDs mark a per-triangle bitset on the GPU.
 
 The bitset stays on the GPU across all views of an edge, so only n_faces/8 bytes are read back per
-edge. Faces are sorted into spatial chunks; a view draws only the chunks that can intersect its
-frustum (depth <= far). When every body of the mesh is closed and faces outward (the bundled
-structures are), only front faces are drawn: seen from outside, a back face is always behind a front
-face (measured 1.5x faster per frame on ssiv and manifold). Otherwise both sides are drawn, and a
-front face wins a depth tie with a back face, as in ray casting. Two ways to mark a frame, chosen per
-mesh (both exact up to depth ties):
+edge. Faces are sorted into spatial chunks (sized for about CHUNK_PIECES pieces each, at most 2.5 m:
+a quarter of the default far plane); a view draws only the chunks that can intersect its frustum
+between the near and far planes. When every body of the mesh is closed and faces outward (the
+bundled structures are), only front faces are drawn: seen from outside, a back face is always behind
+a front face (measured 1.5x faster per frame on ssiv and manifold). Otherwise (open meshes: scans,
+CAD surfaces) both sides are drawn in one pass with no culling, the nearest fragment wins whatever
+its side, as the first hit of a ray does (no depth bias: back faces seen inside folds and hollows of
+dense open meshes are real first hits; a bias that let front faces win near-ties cost 0.5 % of the
+area agreement with embree on the statue). Duplicate faces follow coverage/ties.py (the lowest
+index wins), as in the embree engine. Ways to mark a frame, chosen per mesh (all exact up to depth
+ties):
 
-- ``single`` (geometry-heavy meshes): one pass writes gl_PrimitiveID into an R32UI buffer (with both
-  sides, back faces are pushed a hair behind in the fragment shader), then a compute shader scans
-  the pixel rectangle the drawn chunks can reach and sets the bits.
+- ``single`` (geometry-heavy meshes): one pass writes gl_PrimitiveID into an R32UI buffer, then a
+  compute shader scans the pixel rectangle the drawn chunks can reach and sets the bits.
 - ``culled``: the same ID buffer, drawing both sides as two culled passes (front faces, then back
-  faces with a polygon offset) rather than one: twice the geometry, but early depth tests. With
-  front faces only it is the same as ``single``.
+  faces: at an exact depth tie the front face wins). With front faces only it is ``single``.
 - ``prepass`` (light meshes, where the frame is pixel-bound): a depth-only pass, then the same
   geometry again with depth test EQUAL and early fragment tests, where each visible fragment sets its
   triangle's bit directly; no ID buffer and no scan (1.6x faster per frame on the sphere), but it
-  draws the geometry twice per side, which costs more than the scan once a frame draws thousands of
+  draws the geometry twice, which costs more than the scan once a frame draws thousands of
   triangles.
 - ``readback`` (OpenGL 3.3 core: macOS, old drivers): the ``single`` pass into an integer colour
   attachment (16-bit IDs when they fit), then only the pixel rectangle the drawn chunks can reach is
@@ -34,6 +37,7 @@ import numpy as np
 
 from mocpp_app.coverage import platform
 from mocpp_app.coverage.platform import COMPUTE_GL, READBACK_GL
+from mocpp_app.coverage.ties import duplicate_winner
 from mocpp_app.coverage.views import CameraViews
 from mocpp_app.errors import MocppError
 
@@ -46,20 +50,8 @@ invariant gl_Position;
 void main() { gl_Position = mvp * vec4(in_position, 1.0); }
 """
 
-# Single pass, no culling: back faces lose depth ties against front faces (like polygon offset 1, 4
-# of a 24-bit depth buffer), so where a front and a back face meet at a silhouette the front one wins.
+# The fragment depth is never written: early depth tests keep hidden fragments cheap.
 ID_FRAGMENT_SHADER = """
-#version 430
-uniform uint id_offset;
-out uint face_id;
-void main() {
-    float z = gl_FragCoord.z;
-    gl_FragDepth = gl_FrontFacing ? z : z + max(abs(dFdx(z)), abs(dFdy(z))) + 4.0 / 16777216.0;
-    face_id = uint(gl_PrimitiveID) + id_offset + 1u;
-}
-"""
-
-CULLED_ID_FRAGMENT_SHADER = """
 #version 430
 uniform uint id_offset;
 out uint face_id;
@@ -113,13 +105,14 @@ MODES = ("auto", "single", "culled", "prepass", "readback")
 # The readback mode's shaders: the single pass's, as GLSL 3.30 (everything they use exists there).
 VERTEX_SHADER_330 = VERTEX_SHADER.replace("#version 430", "#version 330 core")
 ID_FRAGMENT_SHADER_330 = ID_FRAGMENT_SHADER.replace("#version 430", "#version 330 core")
-CULLED_ID_FRAGMENT_SHADER_330 = CULLED_ID_FRAGMENT_SHADER.replace("#version 430", "#version 330 core")
-# Draw passes as (face culled, polygon offset): front faces, then back faces pushed a hair behind so a
-# front face wins a silhouette tie (prepass, culled); every face in one pass (single); or, for closed
-# outward meshes, front faces only (every mode).
-SIDES = (("back", (0.0, 0.0)), ("front", (1.0, 4.0)))
+# Draw passes as (face culled, polygon offset): front faces, then back faces (culled); every face in
+# one pass (single, readback, prepass); or, for closed outward meshes, front faces only (every mode).
+SIDES = (("back", (0.0, 0.0)), ("front", (0.0, 0.0)))
 BOTH_SIDES = ((None, (0.0, 0.0)),)
 FRONT_ONLY = SIDES[:1]
+# Chunks hold about this many pieces (measured on the statue, 80k faces: ...).
+CHUNK_PIECES = 2048
+MAX_CHUNK = 2.5
 
 
 def create_context(require: int = COMPUTE_GL):
@@ -160,6 +153,15 @@ def look_at(eye: np.ndarray, forward: np.ndarray, up: np.ndarray) -> np.ndarray:
     return m
 
 
+def chunk_side(pieces: np.ndarray, longest_side: float) -> float:
+    """Side of the cubic chunks: about CHUNK_PIECES pieces each on a surface of the mesh's density
+    (a chunk holds about side^2 of surface), at most MAX_CHUNK (a quarter of the default far plane;
+    the bundled structures get 2.5 m), at least 1/256 of the longest side (bounded chunk count)."""
+    a = 0.5 * np.linalg.norm(np.cross(pieces[:, 1] - pieces[:, 0], pieces[:, 2] - pieces[:, 0]), axis=1)
+    side = np.sqrt(max(float(a.sum()), 1e-12) * CHUNK_PIECES / max(len(pieces), 1))
+    return float(np.clip(side, float(longest_side) / 256.0, max(MAX_CHUNK, float(longest_side) / 64.0)))
+
+
 def spatial_chunks(centroids: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
     """Face order grouped by cubic cell of side `size`, and the start offsets of each group."""
     cells = np.floor((centroids - centroids.min(axis=0)) / size).astype(np.int64)
@@ -194,10 +196,12 @@ class RasterEngine:
         # Long slivers are drawn as pieces of at most `max_edge`: chunks stay compact (culling works)
         # and huge triangles reaching far outside the frustum are not left to the clipper's precision.
         pieces, parent = bisect_to_size(np.asarray(vertices, dtype=np.float64)[faces], max_edge)
-        # 2.5 m chunks (a quarter of the default far plane): a view draws only those near its frustum.
-        size = chunk_size or max(2.5, float(np.ptp(vertices, axis=0).max()) / 64.0)
+        size = chunk_size or chunk_side(pieces, np.ptp(vertices, axis=0).max())
         order, starts = spatial_chunks(pieces.mean(axis=1), size)
-        self.face_of_piece = parent[order]  # drawing order -> original triangle ID
+        winner = duplicate_winner(vertices, faces)  # the tie rule for duplicate faces (ties.py)
+        self.duplicates = 0 if winner is None else int((winner != np.arange(len(faces))).sum())
+        # drawing order -> the original triangle ID it counts for
+        self.face_of_piece = parent[order] if winner is None else winner[parent[order]]
         self.n_pieces = len(pieces)
         if mode == "auto":
             mode = "prepass" if self.n_pieces <= PREPASS_MAX_PIECES else "single"
@@ -206,7 +210,7 @@ class RasterEngine:
         if self.cull_back:
             self._passes = FRONT_ONLY
         else:
-            self._passes = BOTH_SIDES if mode in ("single", "readback") else SIDES
+            self._passes = SIDES if mode == "culled" else BOTH_SIDES
         ends = np.r_[starts[1:], len(pieces)]
         self.chunk_start, self.chunk_count = starts, ends - starts
         sorted_tri = pieces[order]
@@ -222,14 +226,10 @@ class RasterEngine:
         # Readback: 16-bit IDs (half the bytes to read) while piece IDs + 1 fit, else 32-bit.
         self._id_dtype = "u2" if self.n_pieces < 0xFFFF else "u4"
         if self.mode == "readback":
-            self._id = self._program(
-                ID_FRAGMENT_SHADER_330 if self._passes is BOTH_SIDES else CULLED_ID_FRAGMENT_SHADER_330,
-                VERTEX_SHADER_330,
-            )
+            self._id = self._program(ID_FRAGMENT_SHADER_330, VERTEX_SHADER_330)
             self._seen = np.zeros(self.n_pieces + 1, dtype=bool)  # index 0: background
         elif self.mode != "prepass":
-            both_in_one = self._passes is BOTH_SIDES  # back faces lose ties in the shader
-            self._id = self._program(ID_FRAGMENT_SHADER if both_in_one else CULLED_ID_FRAGMENT_SHADER)
+            self._id = self._program(ID_FRAGMENT_SHADER)
             self._mark = self.ctx.compute_shader(MARK_SHADER)
         else:
             self._depth = self._program(DEPTH_FRAGMENT_SHADER)
