@@ -173,7 +173,8 @@ class MeshDistance:
             idx = np.concatenate([np.asarray(n, dtype=np.int64) for n in lists])
             owner = np.repeat(np.arange(start, stop), counts[start:stop])
             # Many pieces of one triangle are often in the ball: measure each triangle once.
-            key = np.unique(owner * np.int64(len(self._faces)) + self._parent[idx])
+            key = np.sort(owner * np.int64(len(self._faces)) + self._parent[idx])
+            key = key[np.r_[True, key[1:] != key[:-1]]]  # (np.unique hashes: far slower here)
             owner, face = np.divmod(key, np.int64(len(self._faces)))
             best = np.full(stop - start, np.inf)
             for s in range(0, len(key), MAX_PAIRS):

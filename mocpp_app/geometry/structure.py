@@ -62,7 +62,9 @@ def _bodies(
     n_v = np.int64(len(verts))
     a, b = faces.ravel(), np.roll(faces, -1, axis=1).ravel()  # directed edges v0v1, v1v2, v2v0
     key, rev = a * n_v + b, b * n_v + a
-    uniq, counts = np.unique(key, return_counts=True)
+    ordered = np.sort(key)
+    first = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
+    uniq, counts = ordered[first], np.diff(np.r_[first, len(ordered)])
 
     def count_of(k: np.ndarray) -> np.ndarray:
         i = np.minimum(np.searchsorted(uniq, k), len(uniq) - 1)
@@ -328,10 +330,10 @@ def structure_from_bytes(
     faces = faces[keep]
     if len(faces) == 0:
         raise MocppError(f"{filename}: every triangle has zero area")
-    used = np.unique(faces)
-    if len(used) < len(vertices):  # unused vertices would stretch the bounding box (and the grid)
-        remap = np.full(len(vertices), -1, dtype=np.int64)
-        remap[used] = np.arange(len(used))
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.ravel()] = True
+    if not used.all():  # unused vertices would stretch the bounding box (and the grid)
+        remap = np.cumsum(used) - 1
         vertices, faces = vertices[used], remap[faces]
     check_scale(vertices, filename)
     faces, flipped, outward = _orient(vertices, faces)
