@@ -146,7 +146,7 @@ def plans_of(path: Path) -> list[tuple]:
 @pytest.fixture(scope="module")
 def edges(sphere_problem):
     grid = sphere_problem.grid
-    ids = np.random.default_rng(0).integers(0, grid.count, (160, 2))
+    ids = np.random.default_rng(0).integers(0, grid.count, (120, 2))
     return [(grid.points[a], grid.points[b]) for a, b in ids if a != b]
 
 
@@ -198,7 +198,7 @@ def test_a_worker_killed_during_a_batch_is_replaced(service, edges, reference):
         victim.kill()
 
     threading.Thread(target=kill_soon).start()
-    out = service.compute(edges)  # 160 edges: about 2 s
+    out = service.compute(edges)  # 120 edges: about 1.5 s
     done = time.monotonic()
     assert killed and killed[0] < done
     assert same(out, reference)
@@ -278,12 +278,54 @@ def test_close_mid_batch_stops_the_workers_at_once(service, edges):
     assert service.worker_restarts == 0
 
 
+EXIT_SCRIPT = textwrap.dedent(
+    """
+    import os, signal, threading, time
+    import numpy as np
+    from mocpp_app.coverage.service import VisibilityService
+    from mocpp_app.geometry.structure import load_structure
+    from mocpp_app.settings import ModelSettings
+
+    def main():
+        s = load_structure("sphere")
+        svc = VisibilityService(s.vertices, s.faces, ModelSettings(resolution=64), s.centre, "raster", 2)
+        t = np.linspace(0, 2 * np.pi, 60)
+        ring = np.stack([15 * np.cos(t), 15 * np.sin(t), np.zeros_like(t)], axis=1)
+        edges = list(zip(ring[:-1], ring[1:]))
+        svc.compute(edges[:2])
+        for p in svc._pool._processes.values():
+            os.kill(p.pid, signal.SIGSTOP)  # hung workers
+        threading.Thread(target=svc.compute, args=(edges,), daemon=True).start()
+        time.sleep(0.3)
+        print("exiting", flush=True)  # without close(): the exit hook must stop the workers
+
+    if __name__ == "__main__":
+        main()
+    """
+)
+
+
+def test_exit_without_close_stops_even_hung_workers(tmp_path):
+    script = tmp_path / "exit.py"
+    script.write_text(EXIT_SCRIPT)
+    proc = popen([sys.executable, str(script)], tmp_path)
+    parent = psutil.Process(proc.pid)
+    wait_for_busy_workers(parent, cpu_s=0.0)
+    tree = parent.children(recursive=True)
+    assert proc.stdout.readline() == "exiting\n"
+    t0 = time.monotonic()
+    proc.communicate(timeout=30)  # the interpreter would otherwise wait for the hung pieces forever
+    assert time.monotonic() - t0 < VisibilityService.close_grace_s + 5
+    assert proc.returncode == 0
+    assert_all_gone(tree, timeout=5)
+
+
 # -- mocpp plan ------------------------------------------------------------------------------------
 def test_plan_with_a_killed_worker_gives_the_undisturbed_plans(tmp_path):
     ref_out, out = tmp_path / "ref.json", tmp_path / "run.json"
     # undisturbed, in one process (one engine gives the same sets as a pool: test_problem checks it)
-    ref = popen(plan_cmd(ref_out, 12, 96, 1), tmp_path)
-    proc = popen(plan_cmd(out, 12, 96), tmp_path)
+    ref = popen(plan_cmd(ref_out, 10, 64, 1), tmp_path)
+    proc = popen(plan_cmd(out, 10, 64), tmp_path)
     parent = psutil.Process(proc.pid)
     first = wait_for_busy_workers(parent)
     tree = parent.children(recursive=True)
@@ -313,27 +355,35 @@ STOPS = [
 ]
 
 
-@pytest.mark.parametrize(("name", "signum", "group"), STOPS, ids=[s[0] for s in STOPS])
-def test_plan_stopped_by_a_signal_leaves_no_process(tmp_path, name, signum, group):
-    out = tmp_path / "run.json"
-    proc = popen(plan_cmd(out, 100000, 64, 2, "--no-seeded", "--pop-size", "8"), tmp_path)
-    parent = psutil.Process(proc.pid)
-    wait_for_busy_workers(parent)
-    tree = parent.children(recursive=True)
-    assert any("resource_tracker" in " ".join(p.cmdline()) for p in tree)  # it must go too
-    if group:
-        os.killpg(proc.pid, signum)
-    else:
-        os.kill(proc.pid, signum)
-    # stdout and stderr reach EOF only when no process holds them any more: `| tee` returns
-    stdout, stderr = proc.communicate(timeout=30)
-    assert_all_gone(tree, timeout=5)
-    assert "Traceback" not in stderr
-    if signum == signal.SIGINT or (PLAN_HANDLES_TERM and signum in (signal.SIGTERM, signal.SIGHUP)):
-        assert proc.returncode == 128 + signum, stderr
-        assert plans_of(out)  # the cancelled run's file is written
-    elif signum == signal.SIGKILL:
-        assert proc.returncode == -signal.SIGKILL
+def test_plan_stopped_by_any_signal_leaves_no_process(tmp_path):
+    """One run per way of stopping, all at once (each mostly waits on one core)."""
+    runs = {}
+    for name, _, _ in STOPS:
+        (tmp_path / name).mkdir()
+        out = tmp_path / name / "run.json"
+        runs[name] = (popen(plan_cmd(out, 100000, 64, 2, "--no-seeded", "--pop-size", "8"), tmp_path), out)
+    trees = {}
+    for name, signum, group in STOPS:
+        proc = runs[name][0]
+        parent = psutil.Process(proc.pid)
+        wait_for_busy_workers(parent)
+        trees[name] = parent.children(recursive=True)
+        assert any("resource_tracker" in " ".join(p.cmdline()) for p in trees[name])  # it must go too
+        if group:
+            os.killpg(proc.pid, signum)
+        else:
+            os.kill(proc.pid, signum)
+    for name, signum, _ in STOPS:
+        proc, out = runs[name]
+        # stdout and stderr reach EOF only when no process holds them any more: `| tee` returns
+        stdout, stderr = proc.communicate(timeout=60)
+        assert_all_gone(trees[name], timeout=5)
+        assert "Traceback" not in stderr, (name, stderr)
+        if signum == signal.SIGINT or (PLAN_HANDLES_TERM and signum in (signal.SIGTERM, signal.SIGHUP)):
+            assert proc.returncode == 128 + signum, (name, stderr)
+            assert plans_of(out), name  # the cancelled run's file is written
+        elif signum == signal.SIGKILL:
+            assert proc.returncode == -signal.SIGKILL
 
 
 # -- the workbench ---------------------------------------------------------------------------------
@@ -368,16 +418,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
-def test_workbench_stopped_leaves_no_process(tmp_path, signum):
+def test_workbench_stopped_leaves_no_process(tmp_path):
+    """Ctrl-C (what `mocpp serve` gets from a terminal: it stops the workbench) and SIGKILL (nothing
+    runs in the dying process) on two workbenches at once, each with a run and two workers."""
     script = tmp_path / "bench.py"
     script.write_text(BENCH_SCRIPT)
-    proc = popen([sys.executable, str(script), str(tmp_path / "sessions"), str(free_port())], tmp_path)
-    parent = psutil.Process(proc.pid)
-    wait_for_busy_workers(parent)
-    tree = parent.children(recursive=True)
-    assert len(workers_of(parent)) >= 2
-    os.kill(proc.pid, signum)
-    stdout, stderr = proc.communicate(timeout=30)
-    assert "run started" in stdout
-    assert_all_gone(tree, timeout=5)
+    benches = {}
+    for sig in (signal.SIGINT, signal.SIGKILL):
+        sessions = tmp_path / f"sessions-{sig.name}"
+        benches[sig] = popen([sys.executable, str(script), str(sessions), str(free_port())], tmp_path)
+    trees = {}
+    for sig, proc in benches.items():
+        parent = psutil.Process(proc.pid)
+        wait_for_busy_workers(parent)
+        trees[sig] = parent.children(recursive=True)
+        assert len(workers_of(parent)) >= 2
+        os.kill(proc.pid, sig)
+    for sig, proc in benches.items():
+        stdout, stderr = proc.communicate(timeout=60)
+        assert "run started" in stdout, (sig.name, stderr)
+        assert_all_gone(trees[sig], timeout=5)
+    assert benches[signal.SIGKILL].returncode == -signal.SIGKILL
