@@ -181,6 +181,14 @@ class Structure:
     def longest_side(self) -> float:
         return float(self.extents.max())
 
+    @property
+    def geometry_key(self) -> str:
+        """What caches of results on this mesh must be keyed by: the file's hash alone is not enough,
+        since the same file read in other units or with another up axis is another geometry."""
+        if self.units == "m" and self.up_axis == "z":
+            return self.sha256
+        return f"{self.sha256}:{self.units}:{self.up_axis}"
+
     def describe(self) -> dict[str, Any]:
         """The run file's "structure" block (how the file was read: units and up axis included)."""
         return {
