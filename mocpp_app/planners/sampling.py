@@ -18,6 +18,7 @@ pending), so the sweep costs about one roadmap instead of eleven.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -116,6 +117,7 @@ class Roadmap:
         batch: int = 32,
         max_samples: int = 8192,
         k_missing: int = 4,
+        tries_per_triangle: int = 4,
     ) -> None:
         self.problem = problem
         self.k = int(k)
@@ -140,7 +142,8 @@ class Roadmap:
         self._sobol_next = 0
         self.sobol_used = 0
         self._pending: list[np.ndarray] = []
-        self.tried: set[int] = set()
+        self._tries = np.zeros(len(self.areas), dtype=np.int32)  # AddMissingView aims per triangle
+        self.tries_per_triangle = int(tries_per_triangle)
         self.missing_attempts = 0
         self.edge_evaluations = 0
         self.seconds = 0.0
@@ -308,84 +311,173 @@ class Roadmap:
         ok = valid_positions(self.problem, cand)
         return cand[np.argmax(ok)] if ok.any() else None
 
-    def grow_missing(
-        self,
-        target: float,
-        attempts: int,
-        prefer: np.ndarray | None = None,
-        group: int = 8,
-        should_stop=None,
-    ) -> bool:
-        """AddMissingView until coverage >= target or `attempts` triangles were tried; True if reached.
+    def _witness_pair(self, tri: int, reach, attempt: int) -> list[np.ndarray] | None:
+        """Two vertices 2 x snapshot_spacing apart centred on a waypoint that sees `tri`, along the
+        direction whose edge gives the camera the heading it sees `tri` with (the edge's middle
+        snapshot is that waypoint's view). Later attempts use other witnesses, then jitter."""
+        from mocpp_app.coverage.reachable import waypoint_views
 
-        Each attempt picks a random unobserved, untried triangle (those in `prefer` first, e.g. the
-        reachable mask), a random valid vertex near it joined to its k nearest vertices connected to
-        q0; the vertex is kept if its edges see something new. Attempts are batched `group` at a
-        time (one parallel edge computation), then decided in order.
-        """
+        wit = reach.witnesses[tri]
+        wit = wit[wit >= 0]
+        if len(wit) == 0:
+            return None
+        w = self.problem.grid.points[int(wit[attempt % len(wit)])].copy()
+        if attempt >= len(wit):
+            w = w + self.rng.normal(size=3) * 0.5
+        s = self.problem.structure
+        c = s.vertices[s.faces[tri]].mean(axis=0)
+        best, look = -np.inf, None
+        for views in waypoint_views(self.problem, w[None], reach.stats.get("headings", 8)):
+            cam = views.camera
+            d = c - views.eyes
+            z = np.einsum("vj,vj->v", d, views.forward)
+            x = np.abs(np.einsum("vj,vj->v", d, views.right))
+            y = np.abs(np.einsum("vj,vj->v", d, views.up))
+            t = cam.tan_half_fov
+            ok = (z > cam.near) & (z < cam.far) & (x <= t * z) & (y <= t * z)
+            score = np.where(ok, z / np.maximum(np.linalg.norm(d, axis=1), 1e-12), -np.inf)
+            k = int(np.argmax(score))
+            if score[k] > best:
+                # the horizontal look direction: forward for the horizontal camera, up for the down one
+                best, look = score[k], views.forward[k] if cam.pitch_deg > -89.999 else views.up[k]
+        if look is None:
+            return None
+        e = np.array([-look[1], look[0], 0.0])
+        e /= max(float(np.linalg.norm(e)), 1e-12)
+        h = self.problem.settings.snapshot_spacing
+        return [w - h * e, w + h * e]
+
+    def _pool(self, reach) -> np.ndarray:
+        """Triangles AddMissingView may still aim at: unobserved, reachable (when known) and tried
+        fewer than `tries_per_triangle` times."""
+        pool = ~self.observed() & (self._tries < self.tries_per_triangle)
+        if reach is not None:
+            pool &= reach.mask
+        return pool
+
+    def grow_missing(self, target: float, attempts: int, reach=None, group: int = 8, should_stop=None) -> str:
+        """AddMissingView until coverage >= target: 'reached', 'exhausted' (no unobserved reachable
+        triangle left to try), 'budget' (`attempts` used; 0 = no budget) or 'stopped'.
+
+        Each attempt picks an unobserved, reachable triangle (area-weighted, so large gaps first)
+        and adds, at a waypoint known to see it (reach.witnesses), a short edge with the heading that
+        sees it, joined to the k_missing nearest vertices connected to q0; without a known witness,
+        a random valid vertex near the triangle. A new view is kept if its edges see something new
+        and it connects. Attempts are batched `group` at a time (one parallel edge computation)."""
         used = 0
-        while self.coverage() < target and used < attempts:
+        while self.coverage() < target:
+            if attempts and used >= attempts:
+                return "budget"
             if should_stop is not None and should_stop():
-                return False
-            obs = self.observed()
-            pool = ~obs
-            if self.tried:
-                pool[list(self.tried)] = False
-            if prefer is not None and (pool & prefer).any():
-                pool &= prefer
-            ids = np.flatnonzero(pool)
+                return "stopped"
+            ids = np.flatnonzero(self._pool(reach))
             if len(ids) == 0:
-                return False
-            picks = self.rng.choice(ids, size=min(group, attempts - used, len(ids)), replace=False)
+                return "exhausted"
+            weight = self.areas[ids] / self.areas[ids].sum()
+            size = min(group, len(ids), attempts - used if attempts else group)
+            picks = self.rng.choice(ids, size=size, replace=False, p=weight)
             used += len(picks)
             self.missing_attempts += len(picks)
-            self.tried.update(int(t) for t in picks)
-            cands = [p for p in (self._near_triangle(int(t)) for t in picks) if p is not None]
+            cands: list[list[np.ndarray]] = []
+            for t in picks:
+                t = int(t)
+                pair = self._witness_pair(t, reach, int(self._tries[t])) if reach is not None else None
+                self._tries[t] += 1
+                if pair is not None:
+                    ok = valid_positions(self.problem, np.array(pair))
+                    pair = pair if ok.all() else [pair[0]] if ok[0] else [pair[1]] if ok[1] else None
+                if pair is None:
+                    near = self._near_triangle(t)
+                    pair = None if near is None else [near]
+                if pair is not None:
+                    cands.append(pair)
             if not cands:
                 continue
             root = self._find(0)
             in_root = np.array([self._find(v) == root for v in range(self.n_vertices)])
-            nbrs = self._neighbour_lists(np.array(cands), allowed=in_root, chain=False, k=self.k_missing)
+            flat = np.array([p for pair in cands for p in pair])
+            nbrs = self._neighbour_lists(flat, allowed=in_root, chain=False, k=self.k_missing)
             a = [self.points[u] for lst in nbrs for u in lst]
-            b = [cands[j] for j, lst in enumerate(nbrs) for _ in lst]
-            recs = iter(self._edge_records(np.array(a).reshape(-1, 3), np.array(b).reshape(-1, 3)))
-            for j, own in enumerate(nbrs):
-                rs = [next(recs) for _ in own]
+            b = [flat[j] for j, lst in enumerate(nbrs) for _ in lst]
+            pair_a = [pair[0] for pair in cands if len(pair) == 2]
+            pair_b = [pair[1] for pair in cands if len(pair) == 2]
+            recs = iter(
+                self._edge_records(np.array(a + pair_a).reshape(-1, 3), np.array(b + pair_b).reshape(-1, 3))
+            )
+            own = [[next(recs) for _ in lst] for lst in nbrs]
+            inner = {j: next(recs) for j, pair in enumerate(cands) if len(pair) == 2}
+            pos = 0
+            for j, pair in enumerate(cands):
+                lists, rs = nbrs[pos : pos + len(pair)], own[pos : pos + len(pair)]
+                pos += len(pair)
                 obs = self.observed()
-                new = any(not r.collides and not obs[r.visible].all() for r in rs)
-                if new:
-                    self._add_vertex(cands[j], own, rs)
-                    if self.coverage() >= target:
-                        return True
-        return self.coverage() >= target
+                all_recs = [r for lst in rs for r in lst] + ([inner[j]] if j in inner else [])
+                new = any(not r.collides and not obs[r.visible].all() for r in all_recs)
+                joined = [any(not r.collides for r in lst) for lst in rs]
+                if len(pair) == 2 and inner[j].collides:  # the pair's own edge is lost: keep one end
+                    if not any(joined):
+                        continue
+                    keep = 0 if joined[0] else 1
+                    pair, lists, rs, joined = [pair[keep]], [lists[keep]], [rs[keep]], [True]
+                    new = any(not r.collides and not obs[r.visible].all() for r in rs[0])
+                if not new or not any(joined):
+                    continue
+                v1 = self._add_vertex(pair[0], lists[0], rs[0])
+                if len(pair) == 2:
+                    self._add_vertex(pair[1], [v1, *lists[1]], [inner[j], *rs[1]])
+                if self.coverage() >= target:
+                    return "reached"
+        return "reached"
 
     def grow(
         self,
         f: float,
         epsilon: float,
         attempts: int,
-        prefer: np.ndarray | None = None,
+        reach=None,
         should_stop=None,
         stall_samples: int = 64,
         stall_gain: float = 0.005,
     ) -> GrowReport:
         """Grow until the edges connected to q0 observe f: Sobol samples to within epsilon of f (or
-        until the last `stall_samples` samples added less than `stall_gain`), then AddMissingView."""
-        state = self.grow_sobol(max(f - epsilon, 0.0), stall_samples, stall_gain, should_stop)
-        if state == "stopped":
-            return GrowReport(False, self.sobol_used, self.missing_attempts, "stopped")
-        if self.coverage() < f:
-            self.grow_missing(f, attempts, prefer, should_stop=should_stop)
-            if should_stop is not None and should_stop() and self.coverage() < f:
-                return GrowReport(False, self.sobol_used, self.missing_attempts, "stopped")
-            if self.coverage() < f:
+        until the last `stall_samples` samples added less than `stall_gain`), then AddMissingView
+        until f or until no reachable, unobserved triangle is left to aim at. An f above the reachable
+        coverage (what the grid waypoints see, united with what the roadmap saw) is reported at once."""
+        if reach is not None:
+            upper = float(self.areas[reach.mask | self.observed()].sum() / self.total_area)
+            if f > upper + 1e-12:
                 return GrowReport(
                     False,
                     self.sobol_used,
                     self.missing_attempts,
-                    f"f={f:.4g} unreachable: the roadmap observed {self.coverage():.4f} of the area after "
-                    f"{self.sobol_used} Sobol samples (Sobol phase {state}) and {self.missing_attempts} "
-                    "AddMissingView attempts",
+                    f"f={f:.4g} unreachable: above the reachable coverage {upper:.4f} (what both cameras "
+                    f"see from every candidate waypoint at every heading, and what the roadmap saw); "
+                    f"the roadmap observes {self.coverage():.4f}",
+                )
+        state = self.grow_sobol(max(f - epsilon, 0.0), stall_samples, stall_gain, should_stop)
+        if state == "stopped":
+            return GrowReport(False, self.sobol_used, self.missing_attempts, "stopped")
+        missing = "not needed"
+        if self.coverage() < f:
+            missing = self.grow_missing(f, attempts, reach, should_stop=should_stop)
+            if missing == "stopped" and self.coverage() < f:
+                return GrowReport(False, self.sobol_used, self.missing_attempts, "stopped")
+            if self.coverage() < f:
+                why = {
+                    "exhausted": "every unobserved reachable triangle was aimed at "
+                    f"{self.tries_per_triangle} times"
+                    if reach is not None
+                    else "every unobserved triangle was aimed at",
+                    "budget": f"the AddMissingView budget of {attempts} attempts is spent",
+                }.get(missing, missing)
+                extra = "" if reach is None else f" (reachable coverage {reach.fraction:.4f})"
+                return GrowReport(
+                    False,
+                    self.sobol_used,
+                    self.missing_attempts,
+                    f"f={f:.4g} unreachable: the roadmap observed {self.coverage():.4f} of the area{extra} "
+                    f"after {self.sobol_used} Sobol samples (Sobol phase {state}) and "
+                    f"{self.missing_attempts} AddMissingView attempts: {why}",
                 )
         return GrowReport(True, self.sobol_used, self.missing_attempts)
 
@@ -473,6 +565,164 @@ def shortcut_walk(problem, graph: TourGraph, seq: list[int]) -> np.ndarray:
     return np.array(pts)
 
 
+def _reachable(problem):
+    from mocpp_app.coverage.reachable import reachable
+
+    return reachable(problem)
+
+
+def run_start(problem, params: dict[str, Any], fs, seed: int, si: int, q0, reach, stop, on_plan) -> bool:
+    """Start `si`: its roadmap grown through the sorted targets `fs`, one plan per f handed to
+    `on_plan(si, fi, plan, report)`; False when `stop()` ended it early. Depends only on (seed, si),
+    so any process gives the same plans."""
+    s = problem.settings
+    sub_seed = int(np.random.SeedSequence([int(seed), si]).generate_state(1)[0])
+    if q0 is None:
+        q0 = random_start(problem, np.random.default_rng(sub_seed))
+    roadmap = Roadmap(
+        problem, q0, sub_seed, params["k"], params["batch"], params["max_samples"], params["k_missing"]
+    )
+    visibility = problem.visibility
+    last: tuple[int, int, Any] | None = None  # (vertices, edges, solution) of the last IP
+    for fi, f in enumerate(fs):
+        if stop():
+            return False
+        tg = time.perf_counter()
+        edges0, frames0, cov_s0 = roadmap.edge_evaluations, visibility.frames_rendered, visibility.seconds
+        grown = roadmap.grow(
+            f, params["epsilon"], params["missing_attempts"], reach, stop, stall_gain=params["stall_gain"]
+        )
+        if grown.message == "stopped":
+            return False
+        grow_s = time.perf_counter() - tg
+        graph, _ = roadmap.tour_graph(s.w_trans, s.w_rot, params["turn_cost"])
+        size = (roadmap.n_vertices, len(roadmap.edges))
+        if last is not None and last[:2] == size:
+            sol, reused = last[2], True  # the roadmap did not change (e.g. f above the reachable coverage)
+        else:
+            sol, reused = solve_tour(graph, params["ip_time_limit"]), False
+        last = (*size, sol)
+        seq = euler_tour(graph.positions, graph.edges, sol.counts, graph.root)
+        pts = graph.positions[seq]
+        if params["shortcut"]:
+            pts = shortcut_walk(problem, graph, seq)
+        ev = problem.evaluate(pts)
+        plan = PlanRecord(pts, None, ev.coverage_score, ev.energy, ev.collisions)
+        report = {
+            "start": si,
+            "q0": [round(float(v), 4) for v in q0],
+            "f": f,
+            "reachable": grown.reached,
+            "message": grown.message,
+            "roadmap_coverage": round(roadmap.coverage(), 6),
+            "achieved_coverage": round(1.0 - ev.coverage_score, 6),
+            "energy": round(ev.energy, 6),
+            "waypoints": len(pts),
+            "roadmap_vertices": roadmap.n_vertices,
+            "roadmap_edges": len(roadmap.edges),
+            "component_vertices": graph.n_vertices,
+            "component_edges": len(graph.edges),
+            "sobol_samples": grown.sobol_samples,
+            "missing_attempts": grown.missing_attempts,
+            "edge_evaluations": roadmap.edge_evaluations,
+            "new_edge_evaluations": roadmap.edge_evaluations - edges0,
+            "frames": visibility.frames_rendered - frames0,
+            "coverage_s": round(visibility.seconds - cov_s0, 3),
+            "roadmap_s": round(grow_s, 3),
+            "ip_reused": reused,
+            "ip_variables": sol.variables,
+            "ip_constraints": sol.constraints,
+            "ip_cover_rows": sol.cover_rows,
+            "ip_triangles": sol.triangles,
+            "ip_rounds": sol.rounds,
+            "ip_cuts": sol.cuts,
+            "ip_optimal": sol.optimal,
+            "ip_status": sol.status,
+            "ip_s": 0.0 if reused else round(sol.seconds, 3),
+            "ip_cbc_s": 0.0 if reused else round(getattr(sol, "cbc_seconds", sol.seconds), 3),
+            "solve_s": round(time.perf_counter() - tg, 3),
+        }
+        on_plan(si, fi, plan, report)
+    return True
+
+
+_start_state: dict[str, Any] = {}
+
+
+def _start_init(structure, settings, engine: str, params, fs, seed: int, reach, queue, cancel) -> None:
+    """A start worker: its own problem (one coverage process: the workers are the parallelism)."""
+    import atexit
+
+    from mocpp_app.problem import InspectionProblem
+
+    problem = InspectionProblem(structure, settings, engine=engine, workers=1)
+    atexit.register(problem.close)
+    _start_state.update(
+        problem=problem, params=params, fs=fs, seed=seed, reach=reach, queue=queue, cancel=cancel
+    )
+
+
+def _start_job(si: int, q0) -> bool:
+    st = _start_state
+    queue = st["queue"]
+
+    def on_plan(si_: int, fi: int, plan: PlanRecord, report: dict[str, Any]) -> None:
+        queue.put((si_, fi, plan, report))
+
+    return run_start(
+        st["problem"], st["params"], st["fs"], st["seed"], si, q0, st["reach"], st["cancel"].is_set, on_plan
+    )
+
+
+def _run_parallel(problem, params, fs, seed, starts, reach, workers: int, stop, on_plan) -> bool:
+    """Run the starts in `workers` spawned processes; plans come back through a queue as they are
+    made (one progress stream). Returns True when cancelled."""
+    import multiprocessing
+    import queue as queue_mod
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    ctx = multiprocessing.get_context("spawn")  # never fork a process holding a GL context
+    q = ctx.Queue()
+    cancel = ctx.Event()
+    args = (
+        problem.structure,
+        problem.settings,
+        problem.visibility.engine_name,
+        params,
+        fs,
+        seed,
+        reach,
+        q,
+        cancel,
+    )
+    cancelled = False
+    with ProcessPoolExecutor(workers, ctx, _start_init, args) as pool:
+        pending = {pool.submit(_start_job, si, q0) for si, q0 in enumerate(starts)}
+        while True:
+            try:
+                while True:
+                    on_plan(*q.get(timeout=0.2))
+            except queue_mod.Empty:
+                pass
+            if stop() and not cancelled:
+                cancelled = True
+                cancel.set()
+                for fut in pending:
+                    fut.cancel()
+            if not pending:
+                break
+            finished, pending = wait(pending, timeout=0.0, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                if not fut.cancelled():
+                    fut.result()  # a worker's error is this run's error
+        while True:  # plans sent just before the last job ended
+            try:
+                on_plan(*q.get(timeout=0.2))
+            except queue_mod.Empty:
+                break
+    return cancelled
+
+
 def _hypervolume(problem, front: np.ndarray) -> float:
     """The front's hypervolume at the structure's reference point (0 if that is unavailable)."""
     try:
@@ -496,32 +746,39 @@ class SamplingPlanner(Planner):
         Param("epsilon", 0.05, "switch to AddMissingView within this of f", 0.0, 1.0),
         Param("stall_gain", 0.005, "also switch when 64 Sobol samples add less coverage than this", 0.0, 1.0),
         Param(
-            "missing_attempts", 120, "AddMissingView triangles tried per target before giving up", 0, 100000
+            "missing_attempts",
+            0,
+            "AddMissingView attempts per target before giving up (0: until no reachable triangle is left)",
+            0,
+            1000000,
         ),
         Param("max_samples", 8192, "Sobol samples per start before giving up", 16, 1 << 20),
         Param("batch", 32, "samples whose edges are computed together (parallel)", 1, 4096),
         Param("turn_cost", 0.5, "IP turn-cost estimate per traversal, in units of w_rot", 0.0, 2.0),
         Param("shortcut", True, "drop waypoints whose edges only see what the rest of the walk sees"),
         Param("ip_time_limit", 10.0, "seconds per integer program (best walk kept)", 0.5, 3600.0),
+        Param(
+            "reachable",
+            True,
+            "compare f with the structure's reachable coverage and aim AddMissingView at reachable "
+            "triangles (computed once per structure and model, cached on disk)",
+        ),
+        Param("parallel", 0, "processes running starts in parallel (0: one per core, 1: in turn)", 0, 64),
     )
     progress_properties = ("generation", "evaluations", "hypervolume", "fraction")
     needs_grid = False  # samples the padded box itself
 
-    def targets(self, problem, params: dict[str, Any]) -> tuple[tuple[float, ...], float | None]:
-        """The sorted f values and the reachable estimate (when it was needed for f_max)."""
-        reach = None
+    def targets(self, problem, params: dict[str, Any], reach=None) -> tuple[float, ...]:
+        """The sorted f values (f_max 0: the structure's reachable coverage)."""
         if params["f"]:
             fs = tuple(sorted(float(v) for v in params["f"]))
             if fs[0] <= 0.0 or fs[-1] > 1.0:
                 raise MocppError("coverage targets f must lie in (0, 1]")
-            return fs, reach
+            return fs
         f_max = float(params["f_max"])
         if f_max <= 0.0:
-            from mocpp_app.geometry.reachable import reachable_coverage
-
-            reach, _ = reachable_coverage(problem)
-            f_max = reach
-        return sweep_values(f_max, int(params["f_count"])), reach
+            f_max = reach.fraction if reach is not None else _reachable(problem).fraction
+        return sweep_values(f_max, int(params["f_count"]))
 
     def solve(
         self,
@@ -531,128 +788,66 @@ class SamplingPlanner(Planner):
         termination: Termination,
         callback: ProgressCallback | None = None,
     ) -> PlannerResult:
-        """One plan per (start, f): per start a roadmap grown through the sorted targets, an IP per f."""
+        """One plan per (start, f): per start a roadmap grown through the sorted targets, an IP per f.
+        Starts are independent (each has its own seed): with `parallel` > 1 they run in that many
+        worker processes, with the same plans as one after another."""
         t0 = time.monotonic()
         params = dict(params)
-        fs, reach = self.targets(problem, params)
-        prefer = None
-        if reach is not None:
-            from mocpp_app.geometry.reachable import reachable_coverage
-
-            prefer = reachable_coverage(problem)[1]
+        reach = _reachable(problem) if params["reachable"] or float(params["f_max"]) <= 0.0 else None
+        fs = self.targets(problem, params, reach)
         if params["start"]:
             if len(params["start"]) != 3:
                 raise MocppError("start must be three numbers x,y,z")
             q = np.array(params["start"], dtype=np.float64)
             if not valid_positions(problem, q[None])[0]:
-                at = ", ".join(f"{v:g}" for v in q)
-                raise MocppError(f"start ({at}) is below the base, inside or within the safety buffer")
-            starts = [q]
+                raise MocppError(f"start {tuple(q)} is below the base, inside or within the safety buffer")
+            starts: list[np.ndarray | None] = [q]
         else:
             starts = [None] * int(params["starts"])
+        use = reach if params["reachable"] else None
         total = len(starts) * len(fs)
-        plans: list[PlanRecord] = []
+        done: dict[tuple[int, int], tuple[PlanRecord, dict[str, Any]]] = {}
         history: list[Progress] = []
-        reports: list[dict[str, Any]] = []
         cancelled = False
-        evaluations = 0
-        s = problem.settings
 
         def stop() -> bool:
-            return termination.should_stop(len(plans), evaluations)
+            return termination.should_stop(len(done), len(done))
 
-        for si, q0 in enumerate(starts):
-            if stop():
-                cancelled = termination.cancel.is_set()
-                break
-            sub_seed = int(np.random.SeedSequence([int(seed), si]).generate_state(1)[0])
-            if q0 is None:
-                q0 = random_start(problem, np.random.default_rng(sub_seed))
-            roadmap = Roadmap(
-                problem,
-                q0,
-                sub_seed,
-                params["k"],
-                params["batch"],
-                params["max_samples"],
-                params["k_missing"],
-            )
-            for f in fs:
+        def on_plan(si: int, fi: int, plan: PlanRecord, report: dict[str, Any]) -> None:
+            done[(si, fi)] = (plan, report)
+            ordered = [done[k] for k in sorted(done)]
+            history.append(self._progress(problem, [p for p, _ in ordered], len(done), t0, total, report))
+            if callback is not None:
+                callback(history[-1])
+
+        workers = int(params["parallel"]) or min(len(starts), os.cpu_count() or 1)
+        workers = max(1, min(workers, len(starts)))
+        if workers > 1:
+            cancelled = _run_parallel(problem, params, fs, seed, starts, use, workers, stop, on_plan)
+        else:
+            for si, q0 in enumerate(starts):
                 if stop():
-                    cancelled = termination.cancel.is_set()
                     break
-                tg = time.perf_counter()
-                grown = roadmap.grow(
-                    f,
-                    params["epsilon"],
-                    params["missing_attempts"],
-                    prefer,
-                    stop,
-                    stall_gain=params["stall_gain"],
-                )
-                if grown.message == "stopped":
-                    cancelled = termination.cancel.is_set()
+                if not run_start(problem, params, fs, seed, si, q0, use, stop, on_plan):
                     break
-                grow_s = time.perf_counter() - tg
-                graph, _ = roadmap.tour_graph(s.w_trans, s.w_rot, params["turn_cost"])
-                sol = solve_tour(graph, params["ip_time_limit"])
-                seq = euler_tour(graph.positions, graph.edges, sol.counts, graph.root)
-                pts = graph.positions[seq]
-                if params["shortcut"]:
-                    pts = shortcut_walk(problem, graph, seq)
-                ev = problem.evaluate(pts)
-                evaluations += 1
-                plans.append(PlanRecord(pts, None, ev.coverage_score, ev.energy, ev.collisions))
-                achieved = 1.0 - ev.coverage_score
-                reports.append(
-                    {
-                        "start": si,
-                        "q0": [round(float(v), 4) for v in q0],
-                        "f": f,
-                        "reachable": grown.reached,
-                        "message": grown.message,
-                        "roadmap_coverage": round(roadmap.coverage(), 6),
-                        "achieved_coverage": round(achieved, 6),
-                        "energy": round(ev.energy, 6),
-                        "waypoints": len(pts),
-                        "roadmap_vertices": roadmap.n_vertices,
-                        "roadmap_edges": len(roadmap.edges),
-                        "component_vertices": graph.n_vertices,
-                        "component_edges": len(graph.edges),
-                        "sobol_samples": grown.sobol_samples,
-                        "missing_attempts": grown.missing_attempts,
-                        "edge_evaluations": roadmap.edge_evaluations,
-                        "roadmap_s": round(grow_s, 3),
-                        "ip_variables": sol.variables,
-                        "ip_constraints": sol.constraints,
-                        "ip_cover_rows": sol.cover_rows,
-                        "ip_triangles": sol.triangles,
-                        "ip_rounds": sol.rounds,
-                        "ip_cuts": sol.cuts,
-                        "ip_optimal": sol.optimal,
-                        "ip_status": sol.status,
-                        "ip_s": round(sol.seconds, 3),
-                        "solve_s": round(time.perf_counter() - tg, 3),
-                    }
-                )
-                history.append(self._progress(problem, plans, evaluations, t0, total, reports[-1]))
-                if callback is not None:
-                    callback(history[-1])
-            else:
-                continue
-            break
+            cancelled = termination.cancel.is_set()
+        keys = sorted(done)
+        plans = [done[k][0] for k in keys]
+        reports = [done[k][1] for k in keys]
         return PlannerResult(
             planner=self.name,
             params=params,
             seed=seed,
             plans=plans,
             history=history,
-            evaluations=evaluations,
+            evaluations=len(plans),
             runtime_s=time.monotonic() - t0,
             cancelled=cancelled,
             extra={
                 "f": list(fs),
-                "reachable_coverage": None if reach is None else round(reach, 6),
+                "reachable_coverage": None if reach is None else round(reach.fraction, 6),
+                "reachable": None if reach is None else reach.stats,
+                "parallel": workers,
                 "per_f": reports,
                 "unreachable": [r["message"] for r in reports if not r["reachable"]],
             },
