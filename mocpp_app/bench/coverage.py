@@ -3,23 +3,49 @@
 Both engines run in this process, one after the other, on identical views; the ratio compares
 their time per frame, and agreement is the area-weighted recall and precision of the main engine's
 visible sets against embree's.
+
+`--scan N` benchmarks a photogrammetry-scale mesh of about N triangles made at bench time
+(assets/make_structures.py make_scan; cached as a PLY in the temporary folder while it fits the
+mesh-file size limit, built in memory above it). `--memory` prints the peak resident memory of the
+steps (mesh, grid and distances, engine) and MB per million triangles; `--grid` times the grid build.
 """
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
-from mocpp_app.commands.common import add_settings_options, add_structure_option, problem_from_args
+from mocpp_app.commands.common import (
+    add_settings_options,
+    add_structure_option,
+    int_at_least,
+    note,
+    problem_from_args,
+    settings_from_args,
+)
 from mocpp_app.coverage.engine import ENGINE_CHOICES, make_engine
 from mocpp_app.coverage.views import edge_views
+from mocpp_app.errors import MocppError
 
 
 def register(bsub) -> None:
     p = bsub.add_parser("coverage", help="coverage engine speed and agreement against naive embree")
-    add_structure_option(p)
+    add_structure_option(p, required=False)
+    p.add_argument(
+        "--scan",
+        type=int_at_least(1000),
+        metavar="N",
+        help="instead of --structure: a generated photogrammetry-scale open mesh of about N triangles",
+    )
+    p.add_argument("--memory", action="store_true", help="print peak memory per step and MB per M triangles")
+    p.add_argument("--grid", action="store_true", help="print the grid build time")
+    p.add_argument("--no-embree", action="store_true", help="time the main engine only (no ratio)")
     p.add_argument("--edges", type=int, default=20, help="random collision-free grid edges (default 20)")
     p.add_argument("--main", default="raster", choices=ENGINE_CHOICES[1:], help="engine to measure")
     p.add_argument("--seed", type=int, default=0)
@@ -47,22 +73,113 @@ def time_engine(engine, views_per_edge) -> tuple[list[np.ndarray], float]:
     return sets, time.perf_counter() - t0
 
 
+def rss_mb() -> tuple[float, float]:
+    """(current, peak) resident memory of this process in MB (Linux /proc; zeros elsewhere)."""
+    out = {"VmRSS": 0.0, "VmHWM": 0.0}
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            key = line.split(":")[0]
+            if key in out:
+                out[key] = float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return out["VmRSS"], out["VmHWM"]
+
+
+def generated_scan(n: int):
+    """A Structure of make_scan(n): from a PLY cached in the temporary folder when the file fits
+    the mesh-file limit (so `mocpp grid --structure <that file>` can use it), else in memory."""
+    from mocpp_app.geometry.structure import ASSETS, MAX_UPLOAD_BYTES, Structure, load_structure
+
+    spec = importlib.util.spec_from_file_location("make_structures", ASSETS / "make_structures.py")
+    if spec is None or spec.loader is None:
+        raise MocppError(f"cannot load {ASSETS / 'make_structures.py'} (it makes the scan)")
+    path = Path(tempfile.gettempdir()) / "mocpp-bench" / f"scan-{n}.ply"
+    if path.is_file():
+        return load_structure(path), path
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    mesh = module.make_scan(n)
+    v, f = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+    if 12 * len(v) + 13 * len(f) + 1024 < MAX_UPLOAD_BYTES:  # binary PLY: float32 xyz, uchar + 3 int32
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.ply")
+        mesh.export(tmp, file_type="ply")
+        tmp.replace(path)
+        return load_structure(path), path
+    digest = hashlib.sha256(v.tobytes() + f.tobytes()).hexdigest()
+    return Structure(f"scan-{n}", v, f, digest, source="generated"), None
+
+
 def run(args) -> int:
-    problem = problem_from_args(args, workers=1)
-    s, structure = problem.settings, problem.structure
+    from mocpp_app.problem import InspectionProblem
+
+    if (args.scan is None) == (args.structure is None):
+        raise MocppError("give either --structure S or --scan N")
+    steps: list[tuple[str, float, float]] = [("start", *rss_mb())]
+    t0 = time.perf_counter()
+    if args.scan is not None:
+        structure, path = generated_scan(args.scan)
+        note(args, f"generated scan: {structure.triangles} triangles" + (f" in {path}" if path else ""))
+        problem = InspectionProblem(structure, settings_from_args(args), engine=args.engine, workers=1)
+    else:
+        problem = problem_from_args(args, workers=1)
+        structure = problem.structure
+    t_load = time.perf_counter() - t0
+    steps.append(("mesh loaded", *rss_mb()))
+    s = problem.settings
+    t0 = time.perf_counter()
+    count = problem.grid.count
+    t_grid = time.perf_counter() - t0
+    steps.append(("grid and distances", *rss_mb()))
     a, b = random_clear_edges(problem, args.edges, args.seed)
     views = [edge_views(p, q, s.cameras(), structure.centre, s.snapshot_spacing) for p, q in zip(a, b)]
     frames = sum(len(g) for v in views for g in v)
+    t0 = time.perf_counter()
     main = make_engine(args.main, structure.vertices, structure.faces)
+    t_engine = time.perf_counter() - t0
     main.visible(views[0])  # warm up: shader compilation, buffers
     main_sets, t_main = time_engine(main, views)
-    if not args.quiet:
-        print(
-            f"main engine done ({t_main:.1f} s); running naive embree on the same views...", file=sys.stderr
-        )
-    ref_sets, t_ref = time_engine(make_engine("embree", structure.vertices, structure.faces), views)
+    steps.append((f"{args.main} engine built and rendering", *rss_mb()))
+    n = len(views)
+    print(f"structure: {structure.name} ({structure.triangles} triangles)")
+    print(f"edges: {n}, frames: {frames} at {s.resolution}x{s.resolution}")
+    if args.grid:
+        print(f"mesh load s: {t_load:.1f}")
+        print(f"grid build s: {t_grid:.1f} ({count} candidate waypoints)")
+        print(f"{args.main} engine build s: {t_engine:.1f}")
+    if not args.no_embree:
+        if not args.quiet:
+            print(
+                f"main engine done ({t_main:.1f} s); running naive embree on the same views...",
+                file=sys.stderr,
+            )
+        ref_sets, t_ref = time_engine(make_engine("embree", structure.vertices, structure.faces), views)
+        recall, precision = agreement(structure.face_areas, main_sets, ref_sets)
+        print(f"embree ms/frame: {1000 * t_ref / frames:.2f}")
+        print(f"embree ms/edge: {1000 * t_ref / n:.1f}")
+    print(f"{args.main} ms/frame: {1000 * t_main / frames:.2f}")
+    print(f"{args.main} ms/edge: {1000 * t_main / n:.1f}")
+    if not args.no_embree:
+        print(f"speed ratio (embree / {args.main}): {t_ref / t_main:.1f}")
+        print(f"area-weighted recall: {recall:.4f}")
+        print(f"area-weighted precision: {precision:.4f}")
+    if args.memory:
+        per_m = 1e6 / max(structure.triangles, 1)
+        for (name, cur, peak), (_, prev, prev_peak) in zip(steps[1:], steps[:-1]):
+            grew = max(peak - prev_peak, cur - prev, 0.0)
+            print(
+                f"memory {name}: rss {cur:.0f} MB, peak {peak:.0f} MB,"
+                f" +{grew:.0f} MB ({grew * per_m:.0f} MB/M tri)"
+            )
+        total = steps[-1][2] - steps[0][1]
+        print(f"memory peak over start: {total:.0f} MB ({total * per_m:.0f} MB per million triangles)")
+    problem.close()
+    return 0
 
-    areas = structure.face_areas
+
+def agreement(areas: np.ndarray, main_sets, ref_sets) -> tuple[float, float]:
+    """Area-weighted recall and precision of the main engine's sets against the reference's."""
     both = only_main = only_ref = 0.0
     for m, r in zip(main_sets, ref_sets):
         inter = np.intersect1d(m, r, assume_unique=True)
@@ -71,14 +188,4 @@ def run(args) -> int:
         only_ref += areas[np.setdiff1d(r, m, assume_unique=True)].sum()
     recall = both / (both + only_ref) if both + only_ref else 1.0
     precision = both / (both + only_main) if both + only_main else 1.0
-    n = len(views)
-    print(f"structure: {structure.name} ({structure.triangles} triangles)")
-    print(f"edges: {n}, frames: {frames} at {s.resolution}x{s.resolution}")
-    print(f"embree ms/frame: {1000 * t_ref / frames:.2f}")
-    print(f"embree ms/edge: {1000 * t_ref / n:.1f}")
-    print(f"{args.main} ms/frame: {1000 * t_main / frames:.2f}")
-    print(f"{args.main} ms/edge: {1000 * t_main / n:.1f}")
-    print(f"speed ratio (embree / {args.main}): {t_ref / t_main:.1f}")
-    print(f"area-weighted recall: {recall:.4f}")
-    print(f"area-weighted precision: {precision:.4f}")
-    return 0
+    return recall, precision
