@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from mocpp_app.geometry.reachable import heading_offsets, reachable_coverage, waypoint_views
+from mocpp_app.coverage.reachable import heading_offsets, reachable_coverage, waypoint_views
 from mocpp_app.problem import InspectionProblem
 from mocpp_app.settings import ModelSettings
 from tests.conftest import mesh_structure
@@ -59,9 +59,42 @@ def test_bottom_face_and_sealed_triangle_are_unreachable(box_problem, monkeypatc
 def test_disk_cache_round_trip(box_problem, tmp_path, monkeypatch):
     monkeypatch.setenv("MOCPP_CACHE_DIR", str(tmp_path))
     fraction, mask = reachable_coverage(box_problem, headings=4)
-    assert len(list(tmp_path.glob("reachable-*.npy"))) == 1
+    assert len(list(tmp_path.glob("reachable-*.npz"))) == 1
     fresh = InspectionProblem(box_problem.structure, box_problem.settings, engine="raster")
     again, mask2 = reachable_coverage(fresh, headings=4)
     assert again == fraction and np.array_equal(mask, mask2)
     assert fresh.visibility._local is None  # loaded, not rendered
     fresh.close()
+
+
+def test_cache_is_atomic_npz_with_witnesses_and_a_settings_change_invalidates_it(
+    box_problem, tmp_path, monkeypatch
+):
+    from mocpp_app.coverage.reachable import cache_path, reachable
+
+    monkeypatch.setenv("MOCPP_CACHE_DIR", str(tmp_path))
+    first = reachable(box_problem, headings=2)
+    path = cache_path(box_problem, headings=2)
+    assert path.is_file() and not list(tmp_path.glob(".*tmp*"))  # written by rename, no leftovers
+    # every witness of a reachable triangle sees it: one grid point's views at 2 headings
+    tri = int(np.flatnonzero(first.mask)[0])
+    wit = first.witnesses[tri]
+    assert (wit >= 0).all() and not (first.witnesses[~first.mask] >= 0).any()
+    fresh = InspectionProblem(box_problem.structure, box_problem.settings, engine="raster")
+    loaded = reachable(fresh, headings=2)
+    assert np.array_equal(loaded.mask, first.mask) and np.array_equal(loaded.witnesses, first.witnesses)
+    assert fresh.visibility._local is None and "loaded_from" in loaded.stats
+    fresh.close()
+    # another model (far plane 4 m): another key, computed again, and it sees less
+    other = InspectionProblem(box_problem.structure, box_problem.settings.replace(far=4.0), engine="raster")
+    assert cache_path(other, headings=2) != path
+    changed = reachable(other, headings=2)
+    assert other.visibility.frames_rendered > 0 and "loaded_from" not in changed.stats
+    assert len(list(tmp_path.glob("reachable-*.npz"))) == 2
+    other.close()
+    # a damaged file is recomputed, not trusted
+    path.write_bytes(b"not an npz")
+    again = InspectionProblem(box_problem.structure, box_problem.settings, engine="raster")
+    assert np.array_equal(reachable(again, headings=2).mask, first.mask)
+    assert again.visibility.frames_rendered > 0
+    again.close()

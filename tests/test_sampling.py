@@ -161,3 +161,50 @@ def test_shortcut_drops_only_redundant_waypoints(box_problem):
     graph = TourGraph(pos, edges, np.ones(2), vis, root=0)
     out = shortcut_walk(box_problem, graph, [0, 1, 2, 1, 0])
     assert np.allclose(out, pos[[0, 1, 0]])  # the spur is gone, triangle 5 still seen on 0-1
+
+
+@pytest.fixture(scope="module")
+def sphere64(tmp_path_factory):
+    from mocpp_app.geometry.structure import load_structure
+
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MOCPP_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+    problem = InspectionProblem(load_structure("sphere"), ModelSettings(resolution=64), engine="raster")
+    yield problem
+    problem.close()
+    mp.undo()
+
+
+def test_sphere_full_coverage_from_one_start_is_reached(sphere64):
+    """The whole sphere is reachable: f = 1.0 must be reached, not given up on."""
+    result = run(sphere64, seed=0, f="0.5,1.0", ip_time_limit=5)
+    assert result.extra["reachable_coverage"] == 1.0
+    for plan, rep in zip(result.plans, result.extra["per_f"]):
+        assert rep["reachable"], rep["message"]
+        assert 1.0 - plan.coverage_score >= rep["f"] and plan.collisions == 0
+        for key in ("frames", "new_edge_evaluations", "ip_cbc_s", "sobol_samples"):
+            assert rep[key] >= 0
+
+
+def test_unreachable_only_above_the_reachable_coverage(box_problem):
+    """On the box (reachable REACHABLE), f below it is reached, f above it reported unreachable."""
+    result = run(box_problem, f=f"{REACHABLE - 0.05:.4f},0.95", ip_time_limit=5)
+    low, high = result.extra["per_f"]
+    reach = result.extra["reachable_coverage"]
+    assert REACHABLE - 0.01 <= reach < 0.95  # the bottom face shows at a few silhouette pixels at 32 px
+    assert low["reachable"] and low["achieved_coverage"] >= low["f"]
+    assert not high["reachable"] and "above the reachable coverage" in high["message"]
+    assert high["ip_reused"]  # nothing to grow for it: the last IP's walk is kept
+    for rep in result.extra["per_f"]:
+        assert rep["reachable"] or rep["f"] > rep["achieved_coverage"]
+
+
+def test_parallel_starts_give_the_same_plans_as_serial(sphere64):
+    serial = run(sphere64, seed=7, f="0.3,0.6", starts=2, parallel=1, ip_time_limit=20)
+    parallel = run(sphere64, seed=7, f="0.3,0.6", starts=2, parallel=2, ip_time_limit=20)
+    assert parallel.extra["parallel"] == 2 and serial.extra["parallel"] == 1
+    assert len(serial.plans) == len(parallel.plans) == 4
+    assert [r["start"] for r in parallel.extra["per_f"]] == [0, 0, 1, 1]
+    for a, b in zip(serial.plans, parallel.plans):
+        assert np.array_equal(a.waypoints, b.waypoints) and a.energy == b.energy
+    assert len(parallel.history) == 4  # one progress report per plan, from the workers

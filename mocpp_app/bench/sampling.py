@@ -1,7 +1,9 @@
 """`mocpp bench sampling`: the sampling planner's sweep over f, with per-f cost and quality figures.
 
-Per f: roadmap size, IP size, roadmap and IP time, achieved coverage (and whether f was reachable);
-then the sweep's wall time, the front's hypervolume at the structure's reference point, and the
+Per f: Sobol samples, AddMissingView attempts, edges evaluated and frames rendered for it, roadmap
+size, IP size, roadmap time (and its coverage-engine part), IP time and CBC's own time, achieved
+coverage (and whether f was reachable against the structure's reachable coverage); then the sweep's
+wall time, the front's hypervolume at the structure's reference point, and the
 guarantee check (achieved coverage >= f for every f, or f reported unreachable).
 """
 
@@ -23,6 +25,7 @@ def register(bsub) -> None:
     p.add_argument("--f-max", type=float, default=None, help="largest target (default: reachable coverage)")
     p.add_argument("--k", type=int, default=None, help="roadmap neighbours per sample")
     p.add_argument("--ip-time-limit", type=float, default=None, help="seconds per integer program")
+    p.add_argument("--parallel", type=int, default=None, help="processes running starts (0: per core)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="also write the run file here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -45,15 +48,14 @@ def run(args) -> int:
         params["k"] = args.k
     if args.ip_time_limit is not None:
         params["ip_time_limit"] = args.ip_time_limit
+    if args.parallel is not None:
+        params["parallel"] = args.parallel
     with problem_from_args(args) as problem:
-        reach_s = None
-        reach = None
-        if not args.f and args.f_max is None:
-            from mocpp_app.geometry.reachable import reachable_coverage
+        from mocpp_app.coverage.reachable import reachable
 
-            t = time.perf_counter()
-            reach, _ = reachable_coverage(problem)
-            reach_s = time.perf_counter() - t
+        t = time.perf_counter()
+        reach_info = reachable(problem)
+        reach, reach_s = reach_info.fraction, time.perf_counter() - t
         t0 = time.perf_counter()
         with PlanProgressBar(f"bench sampling {problem.structure.name}", args.quiet) as bar:
             result, doc = execute(problem, "sampling", params, args.seed, Termination(), bar)
@@ -65,20 +67,25 @@ def run(args) -> int:
             f"model resolution {problem.settings.resolution} engine {problem.visibility.engine_name}"
             f" workers {problem.visibility.workers}",
         ]
-        if reach is not None:
-            lines.append(f"reachable_coverage {reach:.4f} (computed or loaded in {reach_s:.1f} s)")
+        how = (
+            "loaded"
+            if "loaded_from" in reach_info.stats
+            else f"computed, {reach_info.stats['frames']} frames"
+        )
+        lines.append(f"reachable_coverage {reach:.4f} ({how} in {reach_s:.1f} s)")
         lines.append(
-            "start f reachable achieved energy waypoints roadmap_V roadmap_E ip_vars ip_cons ip_rows "
-            "ip_optimal roadmap_s ip_s plan_s"
+            "start f reachable achieved energy waypoints sobol missing edges frames roadmap_V roadmap_E "
+            "ip_vars ip_cons ip_rows ip_cuts ip_optimal roadmap_s coverage_s ip_s cbc_s plan_s"
         )
         ok = True
         for r in result.extra["per_f"]:
             lines.append(
                 f"{r['start']} {r['f']:.4f} {'yes' if r['reachable'] else 'NO'} {r['achieved_coverage']:.4f}"
-                f" {r['energy']:.2f} {r['waypoints']} {r['roadmap_vertices']} {r['roadmap_edges']}"
-                f" {r['ip_variables']} {r['ip_constraints']} {r['ip_cover_rows']}"
-                f" {'yes' if r['ip_optimal'] else 'no'} {r['roadmap_s']:.1f} {r['ip_s']:.1f}"
-                f" {r['solve_s']:.1f}"
+                f" {r['energy']:.2f} {r['waypoints']} {r['sobol_samples']} {r['missing_attempts']}"
+                f" {r['new_edge_evaluations']} {r['frames']} {r['roadmap_vertices']} {r['roadmap_edges']}"
+                f" {r['ip_variables']} {r['ip_constraints']} {r['ip_cover_rows']} {r['ip_cuts']}"
+                f" {'yes' if r['ip_optimal'] else 'reused' if r['ip_reused'] else 'no'} {r['roadmap_s']:.1f}"
+                f" {r['coverage_s']:.1f} {r['ip_s']:.1f} {r['ip_cbc_s']:.1f} {r['solve_s']:.1f}"
             )
             ok &= r["achieved_coverage"] >= r["f"] - 1e-9 or not r["reachable"]
         for msg in result.extra["unreachable"]:
@@ -100,7 +107,8 @@ def run(args) -> int:
             )
         lines += [
             f"plans {len(result.plans)} on_front {int(result.nondominated().sum())}",
-            f"sweep_wall_s {wall:.1f} (per start {wall / max(args.starts, 1):.1f})",
+            f"sweep_wall_s {wall:.1f} (per start {wall / max(args.starts, 1):.1f};"
+            f" {result.extra['parallel']} start process(es))",
             f"edges_computed {problem.visibility.edges_computed} coverage_s {problem.visibility.seconds:.1f}",
             f"reference_point {doc['reference_point'][0]:.2f} {doc['reference_point'][1]:.3f}",
             f"hypervolume {doc['hypervolume']:.4f}",

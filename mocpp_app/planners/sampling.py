@@ -639,7 +639,7 @@ def run_start(problem, params: dict[str, Any], fs, seed: int, si: int, q0, reach
             "ip_optimal": sol.optimal,
             "ip_status": sol.status,
             "ip_s": 0.0 if reused else round(sol.seconds, 3),
-            "ip_cbc_s": 0.0 if reused else round(getattr(sol, "cbc_seconds", sol.seconds), 3),
+            "ip_cbc_s": 0.0 if reused else round(sol.cbc_seconds, 3),
             "solve_s": round(time.perf_counter() - tg, 3),
         }
         on_plan(si, fi, plan, report)

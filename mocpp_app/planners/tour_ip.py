@@ -55,6 +55,7 @@ class TourSolution:
     seconds: float
     status: str
     messages: list[str] = field(default_factory=list)
+    cbc_seconds: float = 0.0  # inside CBC (the rest: building the model, cover rows, cuts, repairs)
 
 
 def cover_rows(visible: list[np.ndarray], n_edges: int) -> tuple[list[np.ndarray], int]:
@@ -244,6 +245,7 @@ def solve_tour(
     messages: list[str] = []
     cuts = 0
     rounds = 0
+    cbc_s = 0.0
     if not rows:  # nothing to observe: the empty walk (stay at the root)
         return TourSolution(
             np.zeros(n_e, dtype=np.int64),
@@ -281,7 +283,9 @@ def solve_tour(
                 threads=threads,
                 options=options,
             )
+        tc = time.perf_counter()
         prob.solve(solver)
+        cbc_s += time.perf_counter() - tc
         status = pulp.LpStatus[prob.status]
         if prob.sol_status not in (pulp.LpSolutionOptimal, pulp.LpSolutionIntegerFeasible):
             messages.append(f"CBC found no solution in round {rounds} ({status})")
@@ -344,6 +348,7 @@ def solve_tour(
         seconds=time.perf_counter() - t0,
         status=status if optimal else f"{status} (not proven optimal)",
         messages=messages,
+        cbc_seconds=cbc_s,
     )
 
 
