@@ -59,20 +59,23 @@ def _bisect(
     return np.concatenate(done), np.concatenate(done_parent)
 
 
-def bisect_to_size(tri: np.ndarray, max_edge: float, max_rounds: int = 64) -> tuple[np.ndarray, np.ndarray]:
+def bisect_to_size(
+    tri: np.ndarray, max_edge: float, max_rounds: int = 64, max_pieces: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Split triangles (T, 3, 3) at the midpoint of their longest edge until no edge exceeds
     `max_edge`; returns the pieces and the index of the triangle each piece came from.
     Unlike 1-to-4 subdivision, a long sliver becomes ~length/max_edge pieces, not its square.
-    The count grows with area / max_edge^2: use bisect_within where the mesh may be huge."""
-    out = _bisect(tri, max_edge, max_rounds, None)
-    assert out is not None
-    return out
+    The count grows with area / max_edge^2, so it is capped (default max(MAX_PIECES, 2 T)): past
+    the cap the edge bound is raised until the pieces fit (see bisect_within)."""
+    budget = max_pieces if max_pieces is not None else max(MAX_PIECES, 2 * len(tri))
+    pieces, parent, _ = bisect_within(tri, max_edge, budget, max_rounds)
+    return pieces, parent
 
 
 def bisect_within(
     tri: np.ndarray, max_edge: float, max_pieces: int, max_rounds: int = 64
 ) -> tuple[np.ndarray, np.ndarray, float]:
-    """bisect_to_size with at most max(max_pieces, len(tri)) pieces: `max_edge` is raised (first to
+    """Bisection with at most max(max_pieces, len(tri)) pieces: `max_edge` is raised (first to
     what the area allows, then doubled) until the pieces fit. Returns pieces, parents, the edge used.
     A failed try stops as soon as it is over budget, so the work and memory stay O(max_pieces)."""
     tri = np.asarray(tri, dtype=np.float64)
@@ -82,7 +85,8 @@ def bisect_within(
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
     # A piece whose longest edge is e has area at most (sqrt(3)/4) e^2: fewer pieces than that bound
     # cannot cover the area, so start there.
-    edge = max(float(max_edge), float(np.sqrt(area / (0.433 * budget))))
+    # (So a mesh that fits is cut exactly as asked.)
+    edge = max(float(max_edge), float(np.sqrt(area / (np.sqrt(3.0) / 4.0 * budget))))
     while True:
         out = _bisect(tri, edge, max_rounds, budget)
         if out is not None:

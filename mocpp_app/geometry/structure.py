@@ -78,6 +78,13 @@ def _bodies(
     return body, closed, np.bincount(body, weights=signed, minlength=n_bodies)
 
 
+def _passes(vertices: np.ndarray, faces: np.ndarray) -> tuple[bool, ...]:
+    """The `merge` values to try: as indexed, then merged; a soup (no vertex shared by two faces, as
+    STL stores meshes) has no closed body as indexed, so only merged."""
+    soup = np.bincount(faces.ravel(), minlength=len(vertices)).max(initial=0) <= 1
+    return (True,) if soup else (False, True)
+
+
 def closed_outward(vertices: np.ndarray, faces: np.ndarray) -> bool:
     """True if every body of the mesh is a closed surface wound consistently with outward normals.
 
@@ -87,7 +94,7 @@ def closed_outward(vertices: np.ndarray, faces: np.ndarray) -> bool:
     vertices merged (a triangle soup, as STL stores it)."""
     if len(faces) == 0:
         return False
-    for merge in (False, True):
+    for merge in _passes(vertices, faces):
         _, closed, volume = _bodies(vertices, faces, merge)
         if closed.all():
             return bool((volume > 0).all())
@@ -107,7 +114,7 @@ def _orient(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int, b
     """orient_outward, plus closed_outward of the result (found on the way)."""
     faces = faces.copy()
     flipped = 0
-    for merge in (False, True):
+    for merge in _passes(vertices, faces):
         body, closed, volume = _bodies(vertices, faces, merge)
         flip = closed & (volume < 0)
         if flip.any():
