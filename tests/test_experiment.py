@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait
 
 from mocpp_app.analysis.experiment import (
     Experiment,
@@ -29,7 +30,7 @@ from mocpp_app.analysis.experiment import (
 from mocpp_app.analysis.report import build_report
 from mocpp_app.errors import MocppError
 from mocpp_app.planners.base import Param, Planner, PlannerResult, PlanRecord, Progress
-from mocpp_app.runs import write_json_atomic
+from mocpp_app.runs import read_run_file, write_json_atomic
 from mocpp_app.settings import ModelSettings
 
 SETTINGS = ModelSettings(resolution=32)
@@ -211,7 +212,15 @@ def fake_run(treatment: str, index: int, shift: float, rng) -> dict:
     c = np.sort(rng.uniform(0, 1, 8))
     e = (1 - c) * 80 + shift + rng.uniform(0, 5, 8)
     plans = [
-        {"id": i, "nondominated": True, "coverage_score": float(c[i]), "energy": float(e[i]), "collisions": 0}
+        {
+            "id": i,
+            "nondominated": True,
+            "coverage_score": float(c[i]),
+            "energy": float(e[i]),
+            "collisions": 0,
+            "waypoints": [[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]],
+            "yaw_deg": [90.0],
+        }
         for i in range(8)
     ]
     history = [
@@ -224,6 +233,8 @@ def fake_run(treatment: str, index: int, shift: float, rng) -> dict:
     ]
     return {
         "format": "mocpp-run/1",
+        "structure": {"name": "fake", "triangles": 1, "area": 1.0, "extents": [1, 1, 1], "sha256": "0" * 64},
+        "settings": {},
         "planner": {"name": "x", "params": {}, "seed": index},
         "evaluations": 40,
         "runtime_s": 1.0 + index,
@@ -274,8 +285,9 @@ def test_report_near_complete_energy(tmp_path: Path) -> None:
 
     def run(treatment: str, index: int, plans: list[tuple[float, float]]) -> dict:
         doc = fake_run(treatment, index, 0.0, np.random.default_rng(index))
+        path = {"waypoints": [[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]], "yaw_deg": [90.0]}
         doc["plans"] = [
-            {"id": i, "nondominated": True, "coverage_score": c, "energy": e, "collisions": 0}
+            {"id": i, "nondominated": True, "coverage_score": c, "energy": e, "collisions": 0, **path}
             for i, (c, e) in enumerate(plans)
         ]
         return doc
@@ -365,3 +377,49 @@ def test_cli_bad_input_exits_2(tmp_path: Path, capsys) -> None:
         err = capsys.readouterr().err
         assert code == 2, (case, err)
         assert err.strip().startswith("mocpp: error:") and len(err.strip().splitlines()) == 1, err
+
+
+def test_report_leaves_out_a_corrupt_run_file_and_says_so(tmp_path: Path, capsys) -> None:
+    rng = np.random.default_rng(0)
+    write_json_atomic(
+        tmp_path / "experiment.json",
+        {"format": "mocpp-experiment/1", "treatments": [{"name": "t", "planner": "x", "params": {}}]},
+    )
+    for i in range(3):
+        write_json_atomic(tmp_path / "runs/t" / f"{i}.json", fake_run("t", i, 0.0, rng))
+    bad = fake_run("t", 3, 0.0, rng)
+    bad["plans"][0]["id"] = "x"
+    write_json_atomic(tmp_path / "runs/t/3.json", bad)
+    _, runs = load_runs(tmp_path)
+    assert [p.name for p, _ in runs["t"]] == ["0.json", "1.json", "2.json"]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mocpp: warning: left out 1 unreadable run file")
+    assert "3.json" in err[0] and "plans[0].id" in err[0]
+
+
+@pytest.mark.slow
+def test_sigterm_during_a_parallel_experiment_keeps_the_runs_in_progress(tmp_path: Path) -> None:
+    """The queued runs are dropped, the ones in progress are finished and written, exit 128 + 15."""
+    import signal
+
+    out = tmp_path / "exp"
+    cmd = [sys.executable, "-m", "mocpp_app", "experiment", "--structure", "sphere", "--resolution", "64"]
+    cmd += ["--treatments", "nsga2", "--runs", "8", "--generations", "40", "--pop-size", "12"]
+    cmd += ["--workers", "2", "--out", str(out), "--quiet"]
+    runs = out / "runs" / "nsga2"
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    try:
+        wait(lambda: len(list(runs.glob("*.json"))) >= 1 or proc.poll() is not None, timeout=240)
+        before = len(list(runs.glob("*.json")))
+        assert proc.poll() is None and before < 4, "the runs were too fast to interrupt"
+        proc.send_signal(signal.SIGTERM)  # both pool processes are inside a run now
+        _, err = proc.communicate(timeout=240)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "finishing the" in err and "Traceback" not in err
+    written = sorted(runs.glob("*.json"))
+    assert before + 1 <= len(written) <= before + 2 < 8  # the runs in progress, none of the queued
+    for p in written:
+        run = read_run_file(p)
+        assert not run["cancelled"] and run["plans"]

@@ -22,6 +22,7 @@ import itertools
 import json
 import multiprocessing
 import re
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -30,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from mocpp_app.errors import MocppError
-from mocpp_app.runs import RUN_FORMAT, now_iso, read_json, write_json_atomic
+from mocpp_app.runs import now_iso, read_json, read_run_file, write_json_atomic
 
 EXPERIMENT_FORMAT = "mocpp-experiment/1"
 EXPERIMENT_FILE = "experiment.json"
@@ -260,15 +261,14 @@ def run_is_complete(path: Path, job: Job) -> bool:
     if not path.is_file():
         return False
     try:
-        run = read_json(path, "run file")
+        run = read_run_file(path)  # a corrupt or hand-edited file is run again
     except MocppError:
         return False
-    planner = run.get("planner") or {}
+    planner = run["planner"]
     written = planner.get("params") or {}
     wanted = _jsonable(job.params)
     return (
-        run.get("format") == RUN_FORMAT
-        and not run.get("cancelled", False)
+        not run.get("cancelled", False)
         and planner.get("name") == job.planner
         and planner.get("seed") == job.seed
         and all(written.get(k) == v for k, v in wanted.items())  # a planner may record more
@@ -453,18 +453,46 @@ def _error_text(exc: BaseException) -> str:
 
 
 def _run_pool(todo: list[Job], processes: int, finish) -> None:
+    """Runs in a spawn process pool, at most `processes` handed to it at a time. On Ctrl-C / SIGTERM
+    nothing more is started, and the runs in progress are waited for and written (a second signal
+    abandons them), so no finished work is lost."""
     ctx = multiprocessing.get_context("spawn")
     pool = cf.ProcessPoolExecutor(max_workers=processes, mp_context=ctx)
+    queue = iter(todo)
+    running: dict[cf.Future, Job] = {}
+
+    def submit_next() -> None:
+        job = next(queue, None)
+        if job is not None:
+            running[pool.submit(run_job, job)] = job
+
+    def collect(fut: cf.Future) -> None:
+        job = running.pop(fut)
+        try:
+            run = fut.result()
+        except Exception as exc:  # a failed run is reported, the others go on
+            finish(job, None, _error_text(exc))
+        else:
+            finish(job, run, None)
+
     try:
-        futures = {pool.submit(run_job, job): job for job in todo}
-        for fut in cf.as_completed(futures):
-            job = futures[fut]
-            try:
-                run = fut.result()
-            except Exception as exc:  # a failed run is reported, the others go on
-                finish(job, None, _error_text(exc))
-            else:
-                finish(job, run, None)
+        for _ in range(processes):
+            submit_next()
+        while running:
+            done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+            for fut in done:
+                collect(fut)
+                submit_next()
+    except KeyboardInterrupt:
+        if running:
+            print(
+                f"mocpp: interrupted: finishing the {len(running)} run(s) in progress and writing them"
+                " (interrupt again to abandon them)",
+                file=sys.stderr,
+            )
+            for fut in cf.as_completed(list(running)):
+                collect(fut)
+        raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
@@ -496,8 +524,11 @@ def _run_dask(todo: list[Job], address: str, finish) -> None:
 
 
 # -- reading back ----------------------------------------------------------------------------------------
-def load_runs(out: str | Path) -> tuple[dict[str, Any], dict[str, list[tuple[Path, dict[str, Any]]]]]:
-    """The experiment file and, per treatment (in its order), the complete run files sorted by index."""
+def load_runs(
+    out: str | Path, warn: Callable[[str], Any] | None = None
+) -> tuple[dict[str, Any], dict[str, list[tuple[Path, dict[str, Any]]]]]:
+    """The experiment file and, per treatment (in its order), the complete, valid run files sorted by
+    index; files that do not validate are left out and named once through `warn` (default stderr)."""
     out = Path(out)
     if not out.is_dir():
         raise MocppError(f"{out}: no such experiment folder")
@@ -508,21 +539,29 @@ def load_runs(out: str | Path) -> tuple[dict[str, Any], dict[str, list[tuple[Pat
     if runs_dir.is_dir():
         names += sorted(p.name for p in runs_dir.iterdir() if p.is_dir() and p.name not in names)
     result: dict[str, list[tuple[Path, dict[str, Any]]]] = {}
+    skipped: list[str] = []
     for name in names:
         files = sorted((runs_dir / name).glob("*.json"), key=lambda p: (_index(p), p.name))
         runs = []
         for p in files:
             try:
-                run = read_json(p, "run file")
-            except MocppError:
+                run = read_run_file(p)
+            except MocppError as exc:  # one bad file must not end (or silently skew) a report
+                skipped.append(str(exc))
                 continue
-            if run.get("format") == RUN_FORMAT and not run.get("cancelled", False):
+            if not run.get("cancelled", False):
                 runs.append((p, run))
         if runs:
             result[name] = runs
+    if skipped:
+        (warn or _warn)(f"left out {len(skipped)} unreadable run file(s); first: {skipped[0]}")
     if not result:
         raise MocppError(f"{out}: no finished runs (expected runs/<treatment>/<index>.json)")
     return meta, result
+
+
+def _warn(message: str) -> None:
+    print(f"mocpp: warning: {message}", file=sys.stderr)
 
 
 def _index(p: Path) -> int:
