@@ -49,7 +49,7 @@ def run(args) -> int:
     from mocpp_app.commands.progress import PlanProgressBar
     from mocpp_app.planners.base import Termination
     from mocpp_app.planners.runner import execute
-    from mocpp_app.runs import write_json_atomic
+    from mocpp_app.runs import show_path, write_json_with_fallback
 
     with problem_from_args(args) as problem:
         t0 = time.perf_counter()
@@ -75,8 +75,10 @@ def run(args) -> int:
         _, circ_doc = execute(problem, "circling", {}, 0, Termination())
         circ = np.array([[p["coverage_score"], p["energy"]] for p in circ_doc["plans"]]).reshape(-1, 2)
         hv_circ = hypervolume(circ, ref)
-        if args.out:
-            write_json_atomic(args.out, doc)
+        if args.out:  # the figures still print if the run file lands elsewhere
+            written, error = write_json_with_fallback(args.out, doc)
+            if error:
+                print(f"mocpp: warning: {error}; the run is kept in {show_path(written)}", file=sys.stderr)
     used = doc["planner"]["params"]
     best, best_circ = near_complete_energy(result.objectives()), near_complete_energy(circ)
     lines = [
