@@ -39,6 +39,7 @@ from mocpp_app.app.charts import ChartPublisher
 from mocpp_app.app.controls import PlannerControls, SettingsControls
 from mocpp_app.app.inputs import ClientMessageFilter
 from mocpp_app.app.meshstore import MeshStore
+from mocpp_app.app.mission_panel import MissionPanel
 from mocpp_app.app.plotly_click import PlotlyClickBridge
 from mocpp_app.app.scene import SceneView
 from mocpp_app.app.state import START_GUARD_S, RunEntry, Selection, WorkbenchState
@@ -127,6 +128,8 @@ class Workbench:
         self.publisher.start()
         self.server.on_client_connect(self._on_connect)
         self._load(initial)
+        self.engine_line = ""
+        self.executor.submit(self._guarded, self._say_engine)
 
     # -- GUI ------------------------------------------------------------------------------------------
     def _structure_options(self) -> list[str]:
@@ -137,6 +140,7 @@ class Workbench:
         gui.configure_theme(control_width="large", show_share_button=False)
         gui.add_markdown("**mocpp workbench** — multiobjective coverage path planning")
         self.error_md = gui.add_markdown("", visible=False)
+        self.engine_notice = gui.add_markdown("", visible=False)
         tabs = gui.add_tab_group()
         for sha in self.meshes.list():
             self._uploads[self._upload_label(sha)] = sha
@@ -167,6 +171,8 @@ class Workbench:
             self.grid_cb.on_update(lambda _e: self.scene.set_grid_visible(self.grid_cb.value))
             with gui.add_folder("Model settings", expand_by_default=False):
                 self.settings_controls = SettingsControls(gui, self.state.settings, self._on_settings)
+            with gui.add_folder("About this machine", expand_by_default=False):
+                self.about_md = gui.add_markdown("engine: checking…")
         with tabs.add_tab("Run"):
             planners = self.state.planners()
             names = list(planners) or ["(none)"]
@@ -202,6 +208,25 @@ class Workbench:
             self.export_plan_btn.on_click(self._on_export_plan)
             self.export_run_btn = gui.add_button("Download run file", icon=viser.Icon.DOWNLOAD, disabled=True)
             self.export_run_btn.on_click(self._on_export_run)
+            self.refine_btn = gui.add_button(
+                "Refine this plan",
+                icon=viser.Icon.WAND,
+                disabled=True,
+                hint="lower the plan's energy without losing coverage (local search, real coverage engine)",
+            )
+            self.refine_btn.on_click(self._on_refine)
+            self.refine_secs = gui.add_number(
+                "refine time limit (s)", 30.0, min=1.0, max=600.0, step=1.0, hint="wall time of the search"
+            )
+            self.refine_md = gui.add_markdown("", visible=False)
+        self.mission = MissionPanel(
+            gui,
+            self.state.sessions,
+            lambda: self._shown,
+            lambda expect: self.state.export_plan(expect=expect)[1],
+            lambda: self.state.structure,
+            lambda fn: self.executor.submit(self._guarded, fn),
+        )
         with gui.add_folder("Compare runs"):
             self.compare_md = gui.add_markdown("no runs yet")
         self.bridge = PlotlyClickBridge(self.server, self._on_chart_click, self._on_arrow_key)
@@ -220,6 +245,17 @@ class Workbench:
         client.camera.up_direction = (0.0, 0.0, 1.0)
         client.camera.position = tuple(centre + np.array([0.55, -0.65, 0.5]) * 2.6 * r)
         client.camera.look_at = tuple(centre)
+
+    def _say_engine(self) -> None:
+        """The engine line (issue 22) in About, and the slow-engine sentence as a notice at the top."""
+        from mocpp_app.coverage.about import engine_summary, slow_engine_warning
+
+        self.engine_line = engine_summary(self.state.engine, self.state.workers)
+        self.about_md.content = "  \n".join(_md_escape(part.strip()) for part in self.engine_line.split("|"))
+        warning = slow_engine_warning(self.state.engine)
+        if warning:
+            self.engine_notice.content = f"<span style='color:#b26a00'>⚠ {_md_escape(warning)}</span>"
+        self.engine_notice.visible = bool(warning)
 
     def _show_error(self, message: str) -> None:
         self.error_md.content = (
@@ -359,6 +395,8 @@ class Workbench:
                 self.state.selection = None
             self._shown = None
             self.export_plan_btn.disabled = True
+            self.refine_btn.disabled = True
+            self.mission.on_selection(None)
             self.inspect_md.content = "click a point of the front (or use the slider / arrow keys)"
             self._show_error("")
             self._update_structure_md()
@@ -457,6 +495,7 @@ class Workbench:
         self._update_compare()
         self._update_slider()
         self._refresh_inspect_text()
+        self._update_refine()
         self.export_run_btn.disabled = shown is None
 
     def _update_run_status(self, shown: RunEntry | None) -> None:
@@ -593,6 +632,8 @@ class Workbench:
             self.last_selection_ms = 1000.0 * (time.perf_counter() - t0)
             self._refresh_inspect_text(force=True)
             self.export_plan_btn.disabled = False
+            self.refine_btn.disabled = self.state.runs[sel.run_key].active
+            self.mission.on_selection(sel.run_key)
             self.state._bump()
 
     def _refresh_inspect_text(self, force: bool = False) -> None:
@@ -655,6 +696,63 @@ class Workbench:
                 )
 
         self.executor.submit(self._guarded, job)
+
+    # -- refinement ------------------------------------------------------------------------------------------
+    def _on_refine(self, event: Any) -> None:
+        if self.state.stop_refining():
+            return  # the button reads "Stop refining" while a search runs
+        expect = self._shown
+        seconds = float(self.refine_secs.value)
+
+        def done() -> None:
+            job = self.state.refining
+            if job is not None and job.plan_id is not None:
+                self._submit_select(lambda: self.state.selection)
+
+        def job() -> None:
+            if expect is None:
+                raise MocppError("select a plan first")
+            self.state.refine_selection(expect, seconds, on_done=done)
+            self.state.set_error("")
+
+        self.executor.submit(self._guarded, job)
+
+    def _update_refine(self) -> None:
+        with self.state.lock:
+            job = self.state.refining
+            if job is None:
+                text, busy = "", False
+            else:
+                busy = job.status == "refining"
+                e0 = job.start[1] if job.start else job.source.get("energy")
+                if busy:
+                    now = f", energy {job.energy:.2f}" if job.energy is not None else ""
+                    pct = 100 * job.fraction if job.fraction is not None else 0.0
+                    text = (
+                        f"refining {job.name} of `{job.run_key}`: {job.moves} moves{now}, "
+                        f"{job.elapsed_s:.0f} of {job.max_seconds:.0f} s ({pct:.0f} %)"
+                    )
+                elif job.status == "failed":
+                    text = f"<span style='color:#c62828'>refining failed: {_md_escape(job.error)}</span>"
+                else:
+                    change = 100 * (job.energy - e0) / e0 if e0 else 0.0
+                    text = (
+                        f"refined {job.name} into **plan {job.plan_id}** ({job.stopped}): energy "
+                        f"{e0:.2f} -> {job.energy:.2f} ({change:+.1f} %), coverage score "
+                        f"{job.start[0]:.4f} -> {job.coverage_score:.4f}, {job.elapsed_s:.1f} s"
+                    )
+        label = "Stop refining" if busy else "Refine this plan"
+        if self.refine_btn.label != label:
+            self.refine_btn.label = label
+        shown = self._shown
+        with self.state.lock:
+            entry = self.state.runs.get(shown[0]) if shown else None
+        disabled = not busy and (entry is None or entry.active)
+        if self.refine_btn.disabled != disabled:
+            self.refine_btn.disabled = disabled
+        if self.refine_md.content != text:
+            self.refine_md.content = text
+        self.refine_md.visible = bool(text)
 
     # -- sessions -------------------------------------------------------------------------------------------
     def _refresh_sessions(self) -> None:
