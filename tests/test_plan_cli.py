@@ -128,3 +128,23 @@ def test_ctrl_c_stops_cleanly_and_still_writes_the_run_file(tmp_path):
     assert "Traceback" not in stderr and "cancelled" in stdout
     run = json.loads(out.read_text())
     assert run["cancelled"] is True and run["plans"] and run["history"]
+
+
+def test_plan_on_a_proxy_writes_full_mesh_scores(tmp_path, capsys):
+    """--decimate plans on a coarser copy; every score in the run file is the full mesh's."""
+    out = tmp_path / "run.json"
+    argv = ["plan", "--structure", "ssiv", "--planner", "circling", "--decimate", "5000"]
+    assert main([*argv, "--out", str(out), *SMALL]) == 0
+    run = json.loads(out.read_text())
+    report = run["extra"]["proxy"]
+    assert 100 <= report["proxy_triangles"] <= 5000 < run["structure"]["triangles"]
+    problem = InspectionProblem(load_structure("ssiv"), ModelSettings(resolution=64), engine="raster")
+    try:
+        full = [problem.evaluate(p["waypoints"]).coverage_score for p in run["plans"]]
+    finally:
+        problem.close()
+    assert [p["coverage_score"] for p in run["plans"]] == pytest.approx(full, abs=1e-6)
+    diffs = report["coverage_score_full_minus_proxy"]
+    assert len(diffs) == len(run["plans"]) and max(map(abs, diffs)) == pytest.approx(
+        report["worst_abs_difference"], abs=1e-6
+    )

@@ -35,7 +35,7 @@ def register(bsub) -> None:
     p.add_argument("--out", help="also write the run file here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_settings_options(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, use_proxy=True)  # plans on a proxy above the triangle budget
 
 
 def run(args) -> int:

@@ -51,7 +51,7 @@ def register(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     add_settings_options(p)
     add_planner_params(p, planners)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, use_proxy=True)  # plans on a proxy above the triangle budget
 
 
 def _int_option(args, name: str) -> int | None:

@@ -16,6 +16,7 @@ from typing import Any
 from mocpp_app.errors import MocppError
 from mocpp_app.planners import get_planner
 from mocpp_app.planners.base import PlannerResult, Progress, ProgressCallback, Termination
+from mocpp_app.planners.rescore import rescore_result
 from mocpp_app.runs import SessionStore, now_iso, run_to_dict
 
 SESSION_WRITE_INTERVAL_S = 2.0
@@ -117,6 +118,7 @@ def execute(
             last_write[0] = time.monotonic()
 
     result = cls().solve(problem, resolved, seed, termination, on_progress)
+    result = rescore_result(problem, result)  # planned on a proxy: the run file has full-mesh scores
     ref, hv = result_hypervolume(problem, result)
     if session_error:
         result.extra = {**result.extra, "session_error": session_error[0]}
