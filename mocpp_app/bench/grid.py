@@ -115,7 +115,7 @@ def run_case(argv: list[str], timeout: float, memory_bytes: int, code: str | Non
         "seconds": seconds,
         "peak_rss_mb": usage.ru_maxrss / 1024.0,
         "count": count,
-        "last_error": lines[-1][:160] if lines else "",
+        "last_error": lines[-1][:300] if lines else "",
     }
 
 

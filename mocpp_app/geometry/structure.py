@@ -43,38 +43,59 @@ MAX_SIDE = 1e6
 FLOAT32_BLUR = 1e-3
 
 
+def _merged_ids(vertices: np.ndarray) -> np.ndarray:
+    """An id per vertex, equal for vertices that coincide to 8 decimals (trimesh's merge rule)."""
+    q = np.round(vertices * 1e8).astype(np.int64)  # |coordinates| < 9e10 m: check_scale comes first
+    order = np.lexsort(q.T[::-1])
+    sq = q[order]
+    new = np.r_[True, np.any(sq[1:] != sq[:-1], axis=1)]
+    ids = np.empty(len(vertices), dtype=np.int64)
+    ids[order] = np.cumsum(new) - 1
+    return ids
+
+
 def _bodies(
     vertices: np.ndarray, faces: np.ndarray, merge: bool
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(body label per face, closed per body, signed volume per body). A body is a set of faces
-    connected through shared edges; it is closed when each of its directed edges appears exactly once
-    and its reverse exactly once in the whole mesh (watertight, consistently wound, manifold).
-    `merge` merges coincident vertices first (a triangle soup, as STL stores it)."""
-    if merge:
-        mesh = trimesh.Trimesh(vertices, faces, process=True, validate=False)
-        if len(mesh.faces) != len(faces):
-            return np.zeros(len(faces), dtype=np.int64), np.zeros(1, dtype=bool), np.zeros(1)
-        verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces, dtype=np.int64)
-    else:
-        mesh = trimesh.Trimesh(vertices, faces, process=False, validate=False)
-        verts = vertices
-    body = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(faces))
-    n_v = np.int64(len(verts))
-    a, b = faces.ravel(), np.roll(faces, -1, axis=1).ravel()  # directed edges v0v1, v1v2, v2v0
+    connected through edges shared by exactly two faces; it is closed when each of its directed
+    edges appears exactly once and its reverse exactly once in the whole mesh (watertight,
+    consistently wound, manifold). `merge` merges coincident vertices first (a triangle soup, as STL
+    stores it). Plain sorting throughout: memory stays a few arrays of 3 x faces integers."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n_f = len(faces)
+    idx = _merged_ids(vertices)[faces] if merge else faces
+    n_v = np.int64(idx.max()) + 1
+    a, b = idx.ravel(), np.roll(idx, -1, axis=1).ravel()  # directed edges v0v1, v1v2, v2v0
+    face_of = np.repeat(np.arange(n_f), 3)
+    # Undirected edges shared by exactly two faces join those faces into one body.
+    und = np.minimum(a, b) * n_v + np.maximum(a, b)
+    order = np.argsort(und, kind="stable")
+    su = und[order]
+    start = np.flatnonzero(np.r_[True, su[1:] != su[:-1]])
+    size = np.diff(np.r_[start, len(su)])
+    pair = start[size == 2]
+    f1, f2 = face_of[order[pair]], face_of[order[pair + 1]]
+    graph = coo_matrix((np.ones(len(f1), dtype=np.int8), (f1, f2)), shape=(n_f, n_f))
+    n_bodies, body = connected_components(graph, directed=False)
+    # Closed: each directed edge once, and its reverse once.
     key, rev = a * n_v + b, b * n_v + a
-    ordered = np.sort(key)
-    first = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
-    uniq, counts = ordered[first], np.diff(np.r_[first, len(ordered)])
+    sk = np.sort(key)
+    first = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
+    uniq, counts = sk[first], np.diff(np.r_[first, len(sk)])
+    del sk, first, order, su, und
 
     def count_of(k: np.ndarray) -> np.ndarray:
         i = np.minimum(np.searchsorted(uniq, k), len(uniq) - 1)
         return np.where(uniq[i] == k, counts[i], 0)
 
     bad_face = ((count_of(key) != 1) | (count_of(rev) != 1)).reshape(-1, 3).any(axis=1)
-    n_bodies = int(body.max()) + 1
     closed = np.bincount(body, weights=bad_face, minlength=n_bodies) == 0
-    tri = verts[faces] - 0.5 * (verts.min(axis=0) + verts.max(axis=0))  # centred: better precision
-    signed = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
+    centre = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))  # centred: better precision
+    t0, t1, t2 = (vertices[faces[:, k]] - centre for k in range(3))
+    signed = np.einsum("ij,ij->i", t0, np.cross(t1, t2)) / 6.0
     return body, closed, np.bincount(body, weights=signed, minlength=n_bodies)
 
 
