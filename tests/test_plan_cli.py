@@ -140,7 +140,8 @@ def test_plan_on_a_proxy_writes_full_mesh_scores(tmp_path, capsys):
     assert 100 <= report["proxy_triangles"] <= 5000 < run["structure"]["triangles"]
     problem = InspectionProblem(load_structure("ssiv"), ModelSettings(resolution=64), engine="raster")
     try:
-        full = [problem.evaluate(p["waypoints"]).coverage_score for p in run["plans"]]
+        plans = [p["waypoint_ids"] or p["waypoints"] for p in run["plans"]]  # ids: the exact points
+        full = [problem.evaluate(plan).coverage_score for plan in plans]
     finally:
         problem.close()
     assert [p["coverage_score"] for p in run["plans"]] == pytest.approx(full, abs=1e-6)
