@@ -177,6 +177,9 @@ def test_distance_guarantees_against_trimesh(case, sphere):
         if _exact_distances(mesh, dense).min() <= thr:
             assert not got[k]
     assert 0 < got.sum() < len(got)
+    # Few samples at a time take the all-at-once path: the same answers.
+    one_by_one = np.array([d.segments_clear(a[k : k + 1], b[k : k + 1], thr, step)[0] for k in range(len(a))])
+    assert np.array_equal(one_by_one, got)
 
 
 def test_a_long_segment_is_tested_without_sampling_all_of_it(sphere):

@@ -27,6 +27,7 @@ from mocpp_app.geometry.structure import Structure
 MAX_PIECES = 2_000_000  # distance pieces for meshes up to a million triangles (2 per triangle above)
 MAX_PAIRS = 250_000  # (point, triangle) pairs per exact closest-point batch (~100 MB of temporaries)
 MAX_SEGMENT = 1e12  # metres: longer segments (or non-finite ones) are refused
+FLAT_SAMPLES = 1024  # segment samples tested all at once (quicker when few); more are refined
 
 
 def _bisect(
@@ -237,6 +238,8 @@ class MeshDistance:
         counts = np.maximum(2, np.ceil(lengths / step).astype(np.int64) + 1)
         margin = 0.5 * lengths / np.maximum(counts - 1, 1)
         need = threshold + margin
+        if counts.sum() <= FLAT_SAMPLES:  # few samples: all at once is quicker than refining
+            return self._segments_flat(a, b, counts, need)
         spacing = lengths / (counts - 1)
         clear = np.ones(len(a), dtype=bool)
         # Live runs of samples: segment, first and last sample index (inclusive).
@@ -264,3 +267,23 @@ class MeshDistance:
             seg = np.concatenate([seg[left], seg[right]])
             lo, hi = np.concatenate([lo[left], mid[right] + 1]), np.concatenate([mid[left] - 1, hi[right]])
         return clear
+
+    def _segments_flat(
+        self, a: np.ndarray, b: np.ndarray, counts: np.ndarray, need: np.ndarray
+    ) -> np.ndarray:
+        """segments_clear with every sample computed at once (the same answer)."""
+        seg = np.repeat(np.arange(len(a)), counts)
+        starts = np.cumsum(counts) - counts
+        t = (np.arange(counts.sum()) - np.repeat(starts, counts)) / np.repeat(counts - 1, counts)
+        samples = a[seg] + t[:, None] * (b - a)[seg]
+        need_s = need[seg]
+        bound = float(need_s.max()) + 2 * self.radius + 1e-9
+        upper, _ = self._tree.query(samples, distance_upper_bound=bound)
+        # A centroid within the need (it lies on the mesh): the segment is too close, exactly.
+        too_close = np.logical_or.reduceat(upper <= need_s, starts)
+        sample_clear = upper - self.radius > need_s  # inf (none within bound) is clear
+        undecided = ~too_close & ~np.logical_and.reduceat(sample_clear, starts)
+        check = undecided[seg] & ~sample_clear
+        if check.any():  # exact distances only where the bounds cannot decide a segment
+            sample_clear[check] = self._exact(samples[check], upper[check]) > need_s[check]
+        return np.logical_and.reduceat(sample_clear & ~too_close[seg], starts)
