@@ -75,6 +75,7 @@ def test_units_hint_describe_and_hash(tmp_path):
     assert any("--units mm" in n for n in raw.notes) and not scaled.notes
     assert np.allclose(scaled.extents, 4.0) and np.isclose(scaled.area, raw.area * 1e-6)
     assert raw.sha256 == scaled.sha256  # the file's hash, however it is read
+    assert raw.geometry_key == raw.sha256 and scaled.geometry_key != raw.geometry_key  # for caches
     d = scaled.describe()
     assert d["units"] == "mm" and d["up_axis"] == "z" and d["extents"] == [4.0, 4.0, 4.0]
     inches = structure_from_bytes(data, "c.stl", units="in")
@@ -255,3 +256,16 @@ def test_a_huge_zero_area_needle_does_not_stretch_the_box_or_drop_the_rest():
     s = structure_from_bytes(_ply(trimesh.Trimesh(verts, faces, process=False)), "needle.ply")
     assert s.triangles == 12 and s.dropped_degenerate == 1
     assert np.allclose(s.extents, 2.0) and len(s.vertices) == 8
+
+
+def test_bench_grid_reports_seconds_and_peak_rss_per_case():
+    out = subprocess.run(
+        [sys.executable, "-m", "mocpp_app", "bench", "grid", "--cases", "cube-4000mm --units mm"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    (line,) = [x for x in out.stdout.splitlines() if x.startswith("grid ")]
+    assert line.startswith("grid cube-4000mm --units mm: ") and line.endswith("count 816")
+    assert " s, peak RSS " in line and "host_cpu" in out.stdout
