@@ -369,6 +369,9 @@ def test_plan_stopped_by_any_signal_leaves_no_process(tmp_path):
         wait_for_busy_workers(parent)
         trees[name] = parent.children(recursive=True)
         assert any("resource_tracker" in " ".join(p.cmdline()) for p in trees[name])  # it must go too
+        stdout_pipe = os.readlink(f"/proc/{proc.pid}/fd/1")
+        for w in workers_of(parent):  # a worker's stdout is its stderr, never the parent's stdout
+            assert os.readlink(f"/proc/{w.pid}/fd/1") == os.readlink(f"/proc/{w.pid}/fd/2") != stdout_pipe
         if group:
             os.killpg(proc.pid, signum)
         else:
@@ -420,7 +423,8 @@ def free_port() -> int:
 
 def test_workbench_stopped_leaves_no_process(tmp_path):
     """Ctrl-C (what `mocpp serve` gets from a terminal: it stops the workbench) and SIGKILL (nothing
-    runs in the dying process) on two workbenches at once, each with a run and two workers."""
+    runs in the dying process; an unhandled SIGTERM is the same) on two workbenches at once, each
+    with a run and two workers."""
     script = tmp_path / "bench.py"
     script.write_text(BENCH_SCRIPT)
     benches = {}
