@@ -100,7 +100,7 @@ class InspectionProblem:
 
     @cached_property
     def _ray_scene(self):
-        from mocpp_app.coverage.raycast import RayScene
+        from mocpp_app.geometry.raycast import RayScene
 
         return RayScene(self.structure.vertices, self.structure.faces)
 

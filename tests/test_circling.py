@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mocpp_app.planners import circling as cl
+from mocpp_app.planners import sweeps as cl
 
 
 def _ring(outline):

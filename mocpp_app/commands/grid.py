@@ -30,7 +30,7 @@ def run(args) -> int:
     with problem_from_args(args, workers=None if args.reachable else 1) as problem:
         data = problem.grid.describe()
         if args.reachable:
-            from mocpp_app.geometry.reachable import reachable_coverage
+            from mocpp_app.coverage.reachable import reachable_coverage
 
             fraction, mask = reachable_coverage(problem)
             data["reachable_coverage"] = round(fraction, 6)

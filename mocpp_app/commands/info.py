@@ -22,7 +22,7 @@ def register(sub) -> None:
 
 
 def _cache_line() -> tuple[str | None, str]:
-    from mocpp_app.geometry.reachable import cache_dir
+    from mocpp_app.coverage.reachable import cache_dir
 
     folder = cache_dir()
     if folder is None:

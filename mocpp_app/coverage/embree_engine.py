@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mocpp_app.coverage.raycast import RayScene
+from mocpp_app.geometry.raycast import RayScene
 from mocpp_app.coverage.ties import duplicate_winner
 from mocpp_app.coverage.views import CameraViews, pixel_rays
 

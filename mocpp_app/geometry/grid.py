@@ -111,7 +111,7 @@ def build_grid(structure: Structure, settings: ModelSettings, distance: MeshDist
 
 def enclosed(structure: Structure, points: np.ndarray) -> np.ndarray:
     """True for points from which every one of 26 lattice directions hits the mesh (inside or sealed)."""
-    from mocpp_app.coverage.raycast import RayScene
+    from mocpp_app.geometry.raycast import RayScene
 
     if len(points) == 0:
         return np.zeros(0, dtype=bool)

@@ -76,9 +76,9 @@ def evolution_start(problem, params: dict, rng: random.Random, n: int) -> Evolut
     """The initial genomes (seeded with p_seeded when `seeded`, from the circling sweeps and, with
     `seed_spirals`, the spiral sweeps), the energy cap, the reference point and the mutation, from
     the parameters both planners declare."""
-    from mocpp_app.analysis.hypervolume import reference_point
-    from mocpp_app.planners.circling import circling_plans, plan_energies
+    from mocpp_app.planners.reference import reference_point
     from mocpp_app.planners.spirals import spiral_plans
+    from mocpp_app.planners.sweeps import circling_plans, plan_energies
 
     circling = circling_plans(problem)
     cap = float(plan_energies(problem, circling[:1])[0]) if params["energy_cap"] and circling else None
@@ -170,7 +170,7 @@ class EvolutionRun:
     def report(self, generation: int, population: Sequence[PlanRecord]) -> None:
         """One generation's Progress (population scores, the archive's front and its hypervolume),
         kept in the history and handed to the callback."""
-        from mocpp_app.analysis.hypervolume import hypervolume
+        from mocpp_app.indicators import hypervolume
 
         front = self.archive.front()
         prog = Progress(

@@ -40,7 +40,8 @@ def _partial_result(name: str, params: dict[str, Any], seed: int, history: list[
 
 def result_hypervolume(problem, result: PlannerResult) -> tuple[tuple[float, float], float]:
     """(reference point, hypervolume of the result's front) at the structure's fixed reference point."""
-    from mocpp_app.analysis.hypervolume import hypervolume, reference_point
+    from mocpp_app.indicators import hypervolume
+    from mocpp_app.planners.reference import reference_point
 
     ref = reference_point(problem)
     obj = result.objectives()
@@ -87,7 +88,7 @@ def execute(
     An empty candidate grid is refused before the run; a run that returns no plan at all is an
     error (MocppError), not a success, unless it was cancelled (Stop, a signal).
     """
-    from mocpp_app.analysis.hypervolume import reference_point
+    from mocpp_app.planners.reference import reference_point
 
     cls = get_planner(planner_name)
     resolved = cls.resolve_params(params)

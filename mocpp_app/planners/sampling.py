@@ -726,7 +726,8 @@ def _run_parallel(problem, params, fs, seed, starts, reach, workers: int, stop, 
 def _hypervolume(problem, front: np.ndarray) -> float:
     """The front's hypervolume at the structure's reference point (0 if that is unavailable)."""
     try:
-        from mocpp_app.analysis.hypervolume import hypervolume, reference_point
+        from mocpp_app.indicators import hypervolume
+        from mocpp_app.planners.reference import reference_point
     except ImportError:  # pragma: no cover - analysis package missing
         return 0.0
     return float(hypervolume(front, reference_point(problem)))

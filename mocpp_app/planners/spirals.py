@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from mocpp_app.planners.circling import colliding_edges, level_plans
 from mocpp_app.planners.operators import dedupe
+from mocpp_app.planners.sweeps import colliding_edges, level_plans
 
 PITCHES = (2, 2.25, 2.5, 2.75, 3, 3.5, 4, 5, 6)  # levels descended per turn
 PHASES = 8  # start angles per pitch, evenly spaced
