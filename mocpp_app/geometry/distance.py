@@ -73,6 +73,14 @@ def bisect_to_size(
     return pieces, parent
 
 
+def _start_edge(tri: np.ndarray, max_edge: float, budget: int) -> float:
+    """The smallest edge bound, from `max_edge` up, that the area allows within `budget` pieces: a
+    piece whose longest edge is e has area at most (sqrt(3)/4) e^2, so fewer pieces than that cannot
+    cover the area. A mesh that fits is cut exactly as asked."""
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+    return max(float(max_edge), float(np.sqrt(area / (np.sqrt(3.0) / 4.0 * budget))))
+
+
 def bisect_within(
     tri: np.ndarray, max_edge: float, max_pieces: int, max_rounds: int = 64
 ) -> tuple[np.ndarray, np.ndarray, float]:
@@ -83,16 +91,67 @@ def bisect_within(
     budget = max(int(max_pieces), len(tri))
     if len(tri) == 0:
         return tri.reshape(0, 3, 3), np.zeros(0, dtype=np.int64), float(max_edge)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
-    # A piece whose longest edge is e has area at most (sqrt(3)/4) e^2: fewer pieces than that bound
-    # cannot cover the area, so start there.
-    # (So a mesh that fits is cut exactly as asked.)
-    edge = max(float(max_edge), float(np.sqrt(area / (np.sqrt(3.0) / 4.0 * budget))))
+    edge = _start_edge(tri, max_edge, budget)
     while True:
         out = _bisect(tri, edge, max_rounds, budget)
         if out is not None:
             return out[0], out[1], edge
         edge *= 2.0
+
+
+def _centroids_within(
+    tri: np.ndarray, max_edge: float, max_pieces: int, max_rounds: int = 64, batch: int = 1 << 17
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """What MeshDistance keeps of bisect_within's pieces (centroids, parents, the largest distance
+    from a centroid to its piece's corners, the edge used), computed batch by batch so only
+    `batch` triangles are being split at a time: the same pieces in another order, without the
+    (pieces, 3, 3) arrays."""
+    tri = np.asarray(tri, dtype=np.float64)
+    budget = max(int(max_pieces), len(tri))
+    edge = _start_edge(tri, max_edge, budget)
+    while True:
+        out = _stream(tri, edge, max_rounds, budget, batch)
+        if out is not None:
+            return (*out, edge)
+        edge *= 2.0
+
+
+def _stream(
+    tri: np.ndarray, max_edge: float, max_rounds: int, budget: int, batch: int
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    cents, parents, radius, n_done = [], [], 0.0, 0
+    stack = [
+        (tri[s : s + batch], np.arange(s, min(s + batch, len(tri))), 0) for s in range(0, len(tri), batch)
+    ]
+    stack.reverse()
+    live = len(tri)
+    while stack:
+        t, par, depth = stack.pop()
+        live -= len(t)
+        lengths = np.linalg.norm(np.roll(t, -1, axis=1) - t, axis=2)
+        long = lengths.max(axis=1) > max_edge if depth < max_rounds else np.zeros(len(t), dtype=bool)
+        done = t[~long]
+        c = done.mean(axis=1)
+        if len(done):
+            radius = max(radius, float(np.linalg.norm(done - c[:, None, :], axis=2).max()))
+        cents.append(c)
+        parents.append(par[~long])
+        n_done += len(done)
+        t, par = t[long], par[long]
+        if n_done + live + 2 * len(t) > budget:
+            return None  # every live triangle ends as at least one piece, these as two
+        if len(t) == 0:
+            continue
+        k = lengths[long].argmax(axis=1)
+        rows = np.arange(len(t))
+        vi, vj, vo = t[rows, k], t[rows, (k + 1) % 3], t[rows, (k + 2) % 3]
+        mid = 0.5 * (vi + vj)
+        halves = np.concatenate([np.stack([vi, mid, vo], axis=1), np.stack([mid, vj, vo], axis=1)])
+        par = np.concatenate([par, par])
+        for s in range(0, len(halves), batch):
+            stack.append((halves[s : s + batch], par[s : s + batch], depth + 1))
+            live += len(stack[-1][0])
+    return np.concatenate(cents), np.concatenate(parents), radius
 
 
 class MeshDistance:
@@ -115,11 +174,10 @@ class MeshDistance:
         """(tree over piece centroids, parent triangle per piece, radius, edge used), built at the
         first query: a grid refused for its settings never pays for it."""
         # Coarser pieces mean a wider ambiguous band (more exact queries) but a smaller tree.
-        tri, parent, edge = bisect_within(self._vertices[self._faces], self._wanted_edge, self._budget)
-        centroids = tri.mean(axis=1)
-        # Every point of a sub-triangle lies within `radius` of its centroid.
-        radius = float(np.linalg.norm(tri - centroids[:, None, :], axis=2).max())
-        del tri
+        # Every point of a piece lies within `radius` of its centroid.
+        centroids, parent, radius, edge = _centroids_within(
+            self._vertices[self._faces], self._wanted_edge, self._budget
+        )
         parent = parent.astype(np.int32 if len(self._faces) < 2**31 else np.int64)
         return cKDTree(centroids), parent, radius, edge
 
