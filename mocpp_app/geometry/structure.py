@@ -81,11 +81,13 @@ def _bodies(
     graph = coo_matrix((np.ones(len(f1), dtype=np.int8), (f1, f2)), shape=(n_f, n_f))
     n_bodies, body = connected_components(graph, directed=False)
     # Closed: each directed edge once, and its reverse once.
+    del order, su, und, start, size, pair, f1, f2, graph, face_of
     key, rev = a * n_v + b, b * n_v + a
+    del a, b
     sk = np.sort(key)
     first = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
     uniq, counts = sk[first], np.diff(np.r_[first, len(sk)])
-    del sk, first, order, su, und
+    del sk, first
 
     def count_of(k: np.ndarray) -> np.ndarray:
         i = np.minimum(np.searchsorted(uniq, k), len(uniq) - 1)
@@ -357,12 +359,13 @@ def structure_from_bytes(
         vertices = vertices @ np.array(UP_AXES[up_axis], dtype=np.float64).T
     if not np.isfinite(vertices).all():
         raise MocppError(f"{filename}: vertex coordinates overflow when scaled to metres")
-    tri = vertices[faces]
-    edges = np.roll(tri, -1, axis=1) - tri
-    areas = 0.5 * np.linalg.norm(np.cross(edges[:, 0], -edges[:, 2]), axis=1)
+    t0, t1, t2 = (vertices[faces[:, k]] for k in range(3))  # (F, 3) each: no (F, 3, 3) temporaries
+    areas = 0.5 * np.linalg.norm(np.cross(t1 - t0, t2 - t0), axis=1)
     # Zero area relative to the triangle's own size: one huge needle does not make the rest "zero".
-    longest = np.linalg.norm(edges, axis=2).max(axis=1)
-    keep = areas > 1e-12 * np.maximum(1.0, longest) ** 2
+    longest_sq = np.maximum.reduce([np.einsum("ij,ij->i", e, e) for e in (t1 - t0, t2 - t1, t0 - t2)])
+    del t0, t1, t2
+    keep = areas > 1e-12 * np.maximum(1.0, longest_sq)
+    del areas, longest_sq
     faces = faces[keep]
     if len(faces) == 0:
         raise MocppError(f"{filename}: every triangle has zero area")
