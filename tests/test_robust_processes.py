@@ -174,7 +174,8 @@ def same(a: list[np.ndarray], b: list[np.ndarray]) -> bool:
     return len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
 
 
-def test_a_worker_killed_between_batches_is_replaced(service, edges, reference):
+def test_a_killed_worker_is_replaced_between_and_during_batches(service, edges, reference):
+    # between two batches
     assert same(service.compute(edges[:10]), reference[:10])
     old = pool_workers(service)
     old[0].kill()
@@ -186,9 +187,7 @@ def test_a_worker_killed_between_batches_is_replaced(service, edges, reference):
     assert_all_gone(old)  # the other old worker went with its pool
     assert {p.pid for p in pool_workers(service)}.isdisjoint(p.pid for p in old)
 
-
-def test_a_worker_killed_during_a_batch_is_replaced(service, edges, reference):
-    service.compute(edges[:4])  # the pool is up
+    # during a batch (the new pool is up)
     victim = pool_workers(service)[1]
     killed = []
 
@@ -202,7 +201,8 @@ def test_a_worker_killed_during_a_batch_is_replaced(service, edges, reference):
     done = time.monotonic()
     assert killed and killed[0] < done
     assert same(out, reference)
-    assert service.worker_restarts == 1 and "signal 9" in service.restart_reasons[0]
+    assert service.worker_restarts == 2 and "signal 9" in service.restart_reasons[1]
+    assert len(service.lines) == 2
 
 
 def test_hung_workers_are_killed_and_replaced(service, edges, reference):

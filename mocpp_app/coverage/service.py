@@ -42,7 +42,8 @@ _EMPTY = np.zeros(0, dtype=np.uint32)
 _EXIT_NO_ENGINE = 3  # a worker's exit code when its engine cannot be made (retrying will not help)
 _WATCH_S = 0.25  # how often a worker checks that its parent is alive
 # Sent to the whole process group by a terminal (Ctrl-C, the terminal closed): the parent decides.
-_GROUP_SIGNALS = {signal.SIGINT, signal.SIGHUP}
+_GROUP_SIGNALS = {getattr(signal, n) for n in ("SIGINT", "SIGHUP") if hasattr(signal, n)}
+_HAVE_SIGMASK = hasattr(signal, "pthread_sigmask")
 
 
 class CoverageWorkerError(MocppError):
@@ -64,7 +65,8 @@ def _init_worker(
     # cleanly and then closes the pool); workers must not die mid-batch.
     for sig in _GROUP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, _GROUP_SIGNALS)  # blocked while it started
+    if _HAVE_SIGMASK:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _GROUP_SIGNALS)  # blocked while it started
     # The parent's stdout carries results (and may be a pipe into `tee`): a worker neither writes
     # to it nor holds it open; what a worker prints goes to stderr.
     try:
@@ -139,7 +141,7 @@ def _group_signals_blocked(on: bool = True):
     """Processes started inside inherit the signal mask: a Ctrl-C or a closed terminal cannot kill a
     worker before it ignores them, nor the multiprocessing resource tracker (which ignores SIGINT
     but not SIGHUP) at all. Only this thread's mask changes."""
-    if not on:
+    if not (on and _HAVE_SIGMASK):
         yield
         return
     old = signal.pthread_sigmask(signal.SIG_BLOCK, _GROUP_SIGNALS)
