@@ -62,6 +62,17 @@ def dumps_finite(data: Any, path: str | Path | None = None, **kwargs: Any) -> st
         raise MocppError(f"{label}cannot be written as JSON ({str(exc).splitlines()[0][:80]})") from None
 
 
+def _file_mode() -> int:
+    """The mode a plain `open(path, "w")` would give (0644 under the usual umask 022): mkstemp's
+    temporary files are 0600, and the renamed file must get the user's normal permissions."""
+    mask = os.umask(0o022)  # read the umask (no reader exists) and put it back at once
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+FILE_MODE = _file_mode()  # read once, at import: os.umask is process-wide, not thread-safe
+
+
 def write_json_atomic(path: str | Path, data: Any) -> None:
     """Write JSON to a temporary file beside `path`, fsync, then rename over it.
 
@@ -74,6 +85,7 @@ def write_json_atomic(path: str | Path, data: Any) -> None:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.fchmod(fd, FILE_MODE)
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
             fh.flush()

@@ -22,12 +22,15 @@ def test_structures_lists_name_triangles_extents_area():
     assert set(rows) == {"sphere", "ssiv", "manifold"}
     assert rows["sphere"][1] == "960" and float(rows["sphere"][2]) == 20.0
     assert len(rows["ssiv"]) == 6 and "," not in out.stdout
+    assert out.stderr.split() == ["name", "triangles", "extent_x_m", "extent_y_m", "extent_z_m", "area_m2"]
+    assert mocpp("structures", "--quiet").stderr == ""
 
 
 def test_grid_prints_count_and_spacing():
     out = mocpp("grid", "--structure", "sphere", "--pad", "4", "--buffer", "2", "--volume-scaling", "1000")
     data = json.loads(out.stdout)
     assert data["count"] > 500 and np.isclose(data["wp_interval"], np.cbrt(28 * 28 * 24 / 1000), atol=1e-5)
+    assert data["spacing"] == data["wp_interval"]
     coarser = json.loads(mocpp("grid", "--structure", "sphere", "--volume-scaling", "200").stdout)
     assert coarser["count"] < data["count"]
 
@@ -80,3 +83,19 @@ def test_usage_mistakes_are_one_line_too(capsys):
             code = exc.code
         err = capsys.readouterr().err.strip()
         assert code == 2 and len(err.splitlines()) == 1 and err.startswith("mocpp: error:"), (case, err)
+
+
+def test_written_files_get_the_users_normal_permissions(tmp_path):
+    """Atomic writes go through a 0600 temporary file; the result is 0666 & ~umask, as open() gives."""
+    import os
+    import stat
+
+    out = tmp_path / "grid.json"
+    old = os.umask(0o022)
+    try:
+        done = mocpp("grid", "--structure", "sphere", "--out", str(out), "--quiet")
+    finally:
+        os.umask(old)
+    assert done.returncode == 0, done.stderr
+    assert stat.S_IMODE(out.stat().st_mode) == 0o644
+    assert not list(tmp_path.glob(".*.tmp"))  # no temporary file left behind

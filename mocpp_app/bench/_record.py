@@ -21,6 +21,8 @@ import tempfile
 from datetime import UTC, datetime
 from pathlib import Path
 
+from mocpp_app.runs import FILE_MODE
+
 PROJECT = Path(__file__).resolve().parents[2]
 BENCHMARKS_MD = PROJECT / "docs" / "benchmarks.md"
 HEADER = """# Measured benchmarks
@@ -102,6 +104,7 @@ def update_section(path: Path, title: str, body: str, stamp: str) -> None:
     out = head.rstrip() + "\n\n" + "".join(sections[k] for k in sorted(sections))
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.fchmod(fd, FILE_MODE)
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(out.rstrip() + "\n")

@@ -49,7 +49,7 @@ def register(bsub) -> None:
     p.add_argument("--edges", type=int, default=20, help="random collision-free grid edges (default 20)")
     p.add_argument("--main", default="raster", choices=ENGINE_CHOICES[1:], help="engine to measure")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress or notes on stderr")
     add_settings_options(p)
     p.set_defaults(func=run)
 

@@ -142,17 +142,24 @@ def problem_from_args(
 def add_planner_params(parser: argparse.ArgumentParser, planners: dict[str, type]) -> None:
     """Options from every planner's declared parameters (--pop-size, --generations, ...).
 
-    Parameters with the same name are shared; each option says which planners use it.
+    Parameters with the same name are shared. `--help` lists them under one heading per planner
+    (the planner's own parameters), after one heading for those several planners share.
     """
     seen: dict[str, tuple[Any, list[str]]] = {}
     for pname, cls in planners.items():
         for p in cls.params:
             seen.setdefault(p.name, (p, []))[1].append(pname)
-    group = parser.add_argument_group("planner parameters (declared by each planner)")
+    shared = parser.add_argument_group("planner parameters shared by several planners")
+    own = {
+        pname: parser.add_argument_group(f"{getattr(cls, 'label', pname)} (--planner {pname}) parameters")
+        for pname, cls in planners.items()
+    }
     for name, (p, users) in seen.items():
+        group = own[users[0]] if len(users) == 1 else shared
         flag = "--" + name.replace("_", "-")
         rng = f" [{p.low}, {p.high}]" if p.low is not None or p.high is not None else ""
-        help_ = f"{p.help}{rng}; default {p.default} ({', '.join(users)})"
+        who = f" ({', '.join(users)})" if len(users) > 1 else ""
+        help_ = f"{p.help}{rng}; default {p.default}{who}"
         if p.kind is bool:
             group.add_argument(flag, dest=f"param_{name}", action=argparse.BooleanOptionalAction, help=help_)
         elif p.choices is not None:

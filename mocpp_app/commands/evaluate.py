@@ -43,7 +43,7 @@ def register(sub) -> None:
         help="score the plan on --structure even though the plan file records another mesh (sha256)",
     )
     p.add_argument("--out", help="write the scores to this JSON file (default: print them)")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress or notes on stderr")
     p.set_defaults(func=run)
 
 

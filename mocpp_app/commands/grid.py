@@ -22,7 +22,7 @@ def register(sub) -> None:
         help="also compute reachable_coverage: the area fraction both cameras see from some candidate "
         "waypoint at some heading (slow the first time, then cached)",
     )
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress or notes on stderr")
     p.set_defaults(func=run)
 
 

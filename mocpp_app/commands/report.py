@@ -26,7 +26,7 @@ def register(sub) -> None:
         help="the two treatments whose EAFs are differenced (default nsga2-seeded,nsga2 when present)",
     )
     p.add_argument("--no-png", action="store_true", help="skip PNG export even when kaleido is installed")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress or notes on stderr")
     p.set_defaults(func=run, out_lock=False)
 
 

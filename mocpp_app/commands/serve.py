@@ -34,7 +34,7 @@ def register(sub) -> None:
         help="serve without the per-launch access token (only for trusted machines and networks)",
     )
     add_settings_options(p)
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress or notes on stderr")
     p.set_defaults(func=run)
 
 

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from mocpp_app.geometry.raycast import RayScene
 from mocpp_app.coverage.ties import duplicate_winner
 from mocpp_app.coverage.views import CameraViews, pixel_rays
+from mocpp_app.geometry.raycast import RayScene
 
 
 class EmbreeEngine:

@@ -31,7 +31,8 @@ class CandidateGrid:
     def describe(self) -> dict[str, Any]:
         return {
             "count": self.count,
-            "wp_interval": round(self.spacing, 6),
+            "wp_interval": round(self.spacing, 6),  # the reference model's name for the spacing
+            "spacing": round(self.spacing, 6),
             "shape": list(self.shape),
             "origin": [round(float(x), 6) for x in self.origin],
         }
