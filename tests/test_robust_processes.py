@@ -443,3 +443,32 @@ def test_workbench_stopped_leaves_no_process(tmp_path):
         assert "run started" in stdout, (sig.name, stderr)
         assert_all_gone(trees[sig], timeout=5)
     assert benches[signal.SIGKILL].returncode == -signal.SIGKILL
+
+
+def test_plan_whose_workers_keep_dying_keeps_the_front_found_so_far(tmp_path):
+    """After the first generation every new coverage worker is killed: the run ends with one error
+    line, exit 2, and a valid run file holding the front found so far, with the reason."""
+    out, sessions = tmp_path / "run.json", tmp_path / "sessions"
+    proc = popen(plan_cmd(out, 400, 128, 2, "--sessions", str(sessions)), tmp_path)
+    parent = psutil.Process(proc.pid)
+    try:
+        end = time.monotonic() + 120  # the session file appears with the first generation's front
+        while time.monotonic() < end and not list(sessions.glob("*/run.json")):
+            assert proc.poll() is None, proc.stderr.read()
+            time.sleep(0.05)
+        while proc.poll() is None and time.monotonic() < end + 120:
+            for w in workers_of(parent):
+                with contextlib.suppress(psutil.NoSuchProcess):
+                    w.kill()
+            time.sleep(0.05)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            proc.kill()
+    errors = [line for line in stderr.splitlines() if line.startswith("mocpp: error:")]
+    assert proc.returncode == 2 and len(errors) == 1, stderr
+    assert "the run ended early" in errors[0] and "Traceback" not in stderr
+    doc = json.loads(out.read_text())
+    assert doc["format"] == "mocpp-run/1" and doc["cancelled"] is True and doc["plans"]
+    assert "coverage worker" in doc["extra"]["stopped_by"]
+    assert any(p["nondominated"] for p in doc["plans"])

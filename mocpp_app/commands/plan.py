@@ -136,4 +136,11 @@ def run(args) -> int:
         f"{result.runtime_s:.1f} s -> {out}{where}\n"
     )
     sys.stdout.flush()
+    stopped_by = result.extra.get("stopped_by")
+    if stopped_by:  # the run file holds the front found before the failure
+        print(
+            f"mocpp: error: the run ended early ({stopped_by}); {out} keeps the front found so far",
+            file=sys.stderr,
+        )
+        return 2
     return interrupted.exit_code if interrupted.fired else 0  # the run file is written either way

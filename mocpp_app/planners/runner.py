@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from mocpp_app.coverage.service import CoverageWorkerError
 from mocpp_app.errors import MocppError
 from mocpp_app.planners import get_planner
 from mocpp_app.planners.base import PlannerResult, Progress, ProgressCallback, Termination
@@ -86,7 +87,9 @@ def execute(
     fails never stops the run: `warn` (default: a line on stderr) is told once, the run goes on,
     and the run file records the failure under extra.session_error.
     An empty candidate grid is refused before the run; a run that returns no plan at all is an
-    error (MocppError), not a success, unless it was cancelled (Stop, a signal).
+    error (MocppError), not a success, unless it was cancelled (Stop, a signal). When the coverage
+    workers cannot go on (CoverageWorkerError) after a first generation, the run ends like a cancel
+    with the front found so far, and extra.stopped_by says why.
     """
     from mocpp_app.planners.reference import reference_point
 
@@ -118,7 +121,14 @@ def execute(
             save_session(run_to_dict(problem, partial, ref, progress.hypervolume, created))
             last_write[0] = time.monotonic()
 
-    result = cls().solve(problem, resolved, seed, termination, on_progress)
+    try:
+        result = cls().solve(problem, resolved, seed, termination, on_progress)
+    except CoverageWorkerError as exc:  # workers keep dying: end the run with what it found
+        if not history or not history[-1].plans:
+            raise
+        result = _partial_result(planner_name, resolved, seed, history)
+        result.cancelled = True
+        result.extra = {"generation": history[-1].generation, "stopped_by": str(exc)}
     result = rescore_result(problem, result)  # planned on a proxy: the run file has full-mesh scores
     ref, hv = result_hypervolume(problem, result)
     if session_error:
