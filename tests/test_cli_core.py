@@ -99,3 +99,28 @@ def test_written_files_get_the_users_normal_permissions(tmp_path):
     assert done.returncode == 0, done.stderr
     assert stat.S_IMODE(out.stat().st_mode) == 0o644
     assert not list(tmp_path.glob(".*.tmp"))  # no temporary file left behind
+
+
+def test_evaluate_reads_the_mesh_in_the_units_the_plan_records(tmp_path):
+    """A plan made on a millimetre CAD mesh read with --units mm scores the same without --units."""
+    import trimesh
+
+    cube = trimesh.creation.box(extents=(4000.0, 4000.0, 4000.0))
+    cube.apply_translation((0.0, 0.0, 2000.0))
+    mesh = tmp_path / "cube.stl"
+    cube.export(mesh)
+    run, plan = tmp_path / "run.json", tmp_path / "plan.json"
+    small = ["--resolution", "64", "--quiet"]
+    made = mocpp(
+        "plan", "--structure", str(mesh), "--units", "mm", "--planner", "circling", "--out", str(run), *small
+    )
+    assert made.returncode == 0, made.stderr
+    assert json.loads(run.read_text())["structure"]["units"] == "mm"
+    assert mocpp("export", str(run), "--plan-id", "0", "--out", str(plan)).returncode == 0
+    scored = mocpp("evaluate", "--structure", str(mesh), str(plan), "--quiet")
+    assert scored.returncode == 0, scored.stderr
+    doc = json.loads(plan.read_text())
+    result = json.loads(scored.stdout)
+    assert np.isclose(result["energy"], doc["energy"], atol=1e-3)
+    assert np.isclose(result["coverage_score"], doc["coverage_score"], atol=1e-3)
+    assert np.isclose(result["total_area"], 6 * 16.0, rtol=1e-6)  # square metres, not mm²

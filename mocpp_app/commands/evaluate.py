@@ -22,6 +22,7 @@ from mocpp_app.commands.common import (
     settings_from_args,
 )
 from mocpp_app.errors import MocppError
+from mocpp_app.geometry.structure import recorded_reading
 from mocpp_app.runs import (
     PLAN_FORMAT,
     RUN_FORMAT,
@@ -73,6 +74,9 @@ def run(args) -> int:
             raise MocppError(f"{source}: records no structure; give --structure S")
         args.structure = name
         notes.append(f"structure {name} (recorded in {source})")
+    reading = recorded_reading(structure)  # read the mesh as the plan's was, unless told otherwise
+    args.units = args.units or reading["units"]
+    args.up_axis = args.up_axis or reading["up_axis"]
     overridden = given_settings(args)
     if settings:
         try:

@@ -114,12 +114,12 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
 
 def _structure_for(args, run_doc: dict):
     """The run's mesh, when a return leg must be checked: --structure, or the bundled one of that name."""
-    from mocpp_app.geometry.structure import bundled_names, load_structure
+    from mocpp_app.geometry.structure import bundled_names, load_structure, recorded_reading
 
     name = args.structure or run_doc["structure"]["name"]
     if args.structure is None and name not in bundled_names():
         return None
-    s = load_structure(name)
+    s = load_structure(name, **recorded_reading(run_doc["structure"]))
     if s.sha256 != run_doc["structure"]["sha256"]:
         if args.structure is None:
             return None

@@ -48,12 +48,12 @@ def register(sub) -> None:
 
 def _problem(doc: dict[str, Any], args):
     from mocpp_app.coverage.service import default_workers
-    from mocpp_app.geometry.structure import load_structure
+    from mocpp_app.geometry.structure import load_structure, recorded_reading
     from mocpp_app.problem import InspectionProblem
     from mocpp_app.settings import ModelSettings
 
     recorded = doc["structure"]
-    structure = load_structure(args.structure or recorded["name"])
+    structure = load_structure(args.structure or recorded["name"], **recorded_reading(recorded))
     if structure.sha256.lower() != recorded["sha256"].lower():
         raise MocppError(
             f"{args.run_file}: the run was made on a mesh with sha256 {recorded['sha256'][:12]}..., "

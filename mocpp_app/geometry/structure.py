@@ -232,6 +232,14 @@ class Structure:
         }
 
 
+def recorded_reading(info: Any) -> dict[str, str]:
+    """How a run or plan file says its mesh was read ({"units", "up_axis"}; metres and z up when it
+    says nothing valid), so a command reloading that mesh reads it the same way."""
+    info = info if isinstance(info, dict) else {}
+    units, up = info.get("units"), info.get("up_axis")
+    return {"units": units if units in UNITS else "m", "up_axis": up if up in UP_AXES else "z"}
+
+
 def unit_hint(structure: Structure) -> str | None:
     """The unit the file is probably in when it was read as metres and looks too big for that
     (longest side over SUSPECT_SIDE m): "mm", the CAD default, when that gives a plausible size; else
