@@ -60,3 +60,18 @@ def test_unknown_structure_and_missing_file_name_the_problem(tmp_path):
         load_structure("nope")
     with pytest.raises(MocppError, match="no such mesh file"):
         load_structure(tmp_path / "missing.stl")
+
+
+def test_a_local_mesh_file_may_be_larger_than_an_upload(tmp_path):
+    """The 64 MiB limit is the workbench's upload limit; a mesh file on disk may be bigger."""
+    from mocpp_app.geometry.structure import MAX_FILE_BYTES, MAX_UPLOAD_BYTES
+
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=5.0)
+    ascii_stl = sphere.export(file_type="stl_ascii").encode()
+    padded = ascii_stl + b"\n" * (MAX_UPLOAD_BYTES + 1 - len(ascii_stl))  # trailing blank lines
+    path = tmp_path / "big.stl"
+    path.write_bytes(padded)
+    assert MAX_FILE_BYTES > len(padded) > MAX_UPLOAD_BYTES
+    assert load_structure(path).triangles == len(sphere.faces)
+    with pytest.raises(MocppError, match="byte limit"):
+        structure_from_bytes(padded, "big.stl")

@@ -89,7 +89,7 @@ def rss_mb() -> tuple[float, float]:
 def generated_scan(n: int):
     """A Structure of make_scan(n): from a PLY cached in the temporary folder when the file fits
     the mesh-file limit (so `mocpp grid --structure <that file>` can use it), else in memory."""
-    from mocpp_app.geometry.structure import ASSETS, MAX_UPLOAD_BYTES, Structure, load_structure
+    from mocpp_app.geometry.structure import ASSETS, MAX_FILE_BYTES, Structure, load_structure
 
     spec = importlib.util.spec_from_file_location("make_structures", ASSETS / "make_structures.py")
     if spec is None or spec.loader is None:
@@ -101,7 +101,7 @@ def generated_scan(n: int):
     spec.loader.exec_module(module)
     mesh = module.make_scan(n)
     v, f = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
-    if 12 * len(v) + 13 * len(f) + 1024 < MAX_UPLOAD_BYTES:  # binary PLY: float32 xyz, uchar + 3 int32
+    if 12 * len(v) + 13 * len(f) + 1024 < MAX_FILE_BYTES:  # binary PLY: float32 xyz, uchar + 3 int32
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.ply")
         mesh.export(tmp, file_type="ply")

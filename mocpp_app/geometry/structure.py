@@ -19,7 +19,8 @@ from mocpp_app.errors import MocppError
 ASSETS = Path(__file__).resolve().parents[2] / "assets"
 BUNDLED = {"sphere": "sphere.ply", "ssiv": "ssiv.ply", "manifold": "manifold.ply"}
 MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf")
-MAX_UPLOAD_BYTES = 64 * 1024 * 1024
+MAX_UPLOAD_BYTES = 64 * 1024 * 1024  # what a browser may send the workbench
+MAX_FILE_BYTES = 2 * 1024**3  # a local mesh file (a 5M-triangle binary STL is 250 MB)
 
 # The file's length unit, in metres: vertices are scaled to metres when the mesh is loaded.
 UNITS = {"m": 1.0, "mm": 1e-3, "cm": 1e-2, "in": 0.0254, "ft": 0.3048}
@@ -317,10 +318,15 @@ def load_structure(
         if not path.is_file():
             raise MocppError(f"{key}: no such mesh file")
         try:
+            size = path.stat().st_size
+            if size > MAX_FILE_BYTES:
+                raise MocppError(
+                    f"{key}: {size} bytes is over the {MAX_FILE_BYTES} byte limit for mesh files"
+                )
             data = path.read_bytes()
         except OSError as exc:
             raise MocppError(f"{key}: cannot read mesh file ({exc.strerror})") from None
-        s = structure_from_bytes(data, path.name, path.stem, str(path), units, up_axis)
+        s = structure_from_bytes(data, path.name, path.stem, str(path), units, up_axis, MAX_FILE_BYTES)
     for line in s.notes if warn is not None else ():
         warn(line)
     return s
@@ -333,8 +339,10 @@ def structure_from_bytes(
     source: str = "",
     units: str = "m",
     up_axis: str = "z",
+    max_bytes: int = MAX_UPLOAD_BYTES,
 ) -> Structure:
-    """Parse and validate mesh bytes (a file or an upload); a multi-part scene is merged into one mesh.
+    """Parse and validate mesh bytes (an upload, at most `max_bytes`, or a file); a multi-part scene is
+    merged into one mesh.
 
     Vertices are scaled from `units` to metres and rotated so `up_axis` is +z; zero-area triangles
     (and vertices no triangle uses) are dropped; closed bodies wound inside out are flipped."""
@@ -344,8 +352,8 @@ def structure_from_bytes(
         raise MocppError(f"{filename}: unsupported mesh type; use one of {', '.join(MESH_SUFFIXES)}")
     if len(data) == 0:
         raise MocppError(f"{filename}: the file is empty")
-    if len(data) > MAX_UPLOAD_BYTES:
-        raise MocppError(f"{filename}: {len(data)} bytes is over the {MAX_UPLOAD_BYTES} byte limit")
+    if len(data) > max_bytes:
+        raise MocppError(f"{filename}: {len(data)} bytes is over the {max_bytes} byte limit")
     try:
         loaded = trimesh.load(io.BytesIO(data), file_type=suffix[1:], force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for malformed files
