@@ -98,3 +98,19 @@ def test_cache_is_atomic_npz_with_witnesses_and_a_settings_change_invalidates_it
     assert np.array_equal(reachable(again, headings=2).mask, first.mask)
     assert again.visibility.frames_rendered > 0
     again.close()
+
+
+def test_the_same_file_read_in_other_units_has_another_cache_key(tmp_path, monkeypatch):
+    from mocpp_app.coverage.reachable import cache_path
+    from mocpp_app.geometry.structure import structure_from_bytes
+
+    monkeypatch.setenv("MOCPP_CACHE_DIR", str(tmp_path))
+    box = trimesh.creation.box((4000, 4000, 4000))
+    box.apply_translation((0, 0, 2000))
+    data = box.export(file_type="stl")
+    in_mm = structure_from_bytes(data, "box.stl", units="mm")
+    in_cm = structure_from_bytes(data, "box.stl", units="cm")
+    assert in_mm.sha256 == in_cm.sha256  # the file's hash, whatever the reading
+    settings = ModelSettings(resolution=32, volume_scaling=100)
+    paths = {cache_path(InspectionProblem(s, settings, engine="raster")) for s in (in_mm, in_cm)}
+    assert len(paths) == 2

@@ -94,8 +94,9 @@ def _key(problem, headings: int, resolution: int) -> str:
     payload = json.dumps(
         {
             "v": CACHE_VERSION,
-            "mesh": problem.structure.sha256,
+            "mesh": problem.structure.geometry_key,  # the file as read: units and up axis count
             "faces": problem.structure.triangles,
+            "proxy": None if getattr(problem, "proxy", None) is None else problem.proxy.sha256,
             "settings": problem.settings.to_dict(),
             "headings": headings,
             "resolution": resolution,
