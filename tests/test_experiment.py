@@ -423,3 +423,26 @@ def test_sigterm_during_a_parallel_experiment_keeps_the_runs_in_progress(tmp_pat
     for p in written:
         run = read_run_file(p)
         assert not run["cancelled"] and run["plans"]
+
+
+def test_an_experiment_on_a_millimetre_mesh_reads_it_in_millimetres(tmp_path: Path) -> None:
+    """Runs (here in this process) load the mesh with the experiment's --units, and a resumed
+    experiment refuses another reading of the same file."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=(4000.0, 4000.0, 4000.0))
+    box.apply_translation((0.0, 0.0, 2000.0))
+    mesh = tmp_path / "box.stl"
+    box.export(mesh)
+    out = tmp_path / "exp"
+    base = [sys.executable, "-m", "mocpp_app", "experiment", "--structure", str(mesh), "--resolution", "32"]
+    base += ["--treatments", "circling", "--runs", "1", "--out", str(out), "--quiet"]
+    done = subprocess.run([*base, "--units", "mm"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    run = read_run_file(out / "runs" / "circling" / "0.json")
+    assert run["structure"]["units"] == "mm" and run["plans"]
+    assert max(run["structure"]["extents"]) == pytest.approx(4.0)
+    again = subprocess.run(
+        [*base, "--units", "cm", "--runs", "2"], capture_output=True, text=True, timeout=300
+    )
+    assert again.returncode == 2 and "--units mm" in again.stderr

@@ -201,6 +201,7 @@ class Job:
     index: int
     termination: dict[str, Any] = field(default_factory=dict)
     planner_module: str | None = None  # imported first in the worker (planners defined outside mocpp)
+    reading: dict[str, str] = field(default_factory=dict)  # how the mesh file is read: units, up axis
 
 
 _PROBLEMS: dict[tuple, Any] = {}
@@ -215,7 +216,7 @@ def _problem_for(job: Job):
     from mocpp_app.settings import ModelSettings
 
     key = (job.structure, json.dumps(job.settings, sort_keys=True), job.engine, job.workers)
-    key += (threading.get_ident(),)
+    key += (json.dumps(job.reading, sort_keys=True), threading.get_ident())
     with _PROBLEMS_LOCK:
         problem = _PROBLEMS.get(key)
         if problem is None:
@@ -223,7 +224,7 @@ def _problem_for(job: Job):
                 _PROBLEMS.pop(next(iter(_PROBLEMS))).close()
             settings = ModelSettings.from_dict(job.settings)
             problem = InspectionProblem(
-                load_structure(job.structure), settings, engine=job.engine, workers=job.workers
+                load_structure(job.structure, **job.reading), settings, engine=job.engine, workers=job.workers
             )
             _PROBLEMS[key] = problem
     return problem
@@ -233,7 +234,7 @@ def adopt_problem(job: Job, problem) -> None:
     """Let in-process runs reuse a problem the caller already built (same structure and settings)."""
     key = (job.structure, json.dumps(job.settings, sort_keys=True), job.engine, job.workers)
     with _PROBLEMS_LOCK:
-        _PROBLEMS[key + (threading.get_ident(),)] = problem
+        _PROBLEMS[key + (json.dumps(job.reading, sort_keys=True), threading.get_ident())] = problem
 
 
 def run_job(job: Job, callback=None) -> dict[str, Any]:
@@ -293,8 +294,10 @@ class Experiment:
 
     def jobs(self, workers: int = 1) -> list[Job]:
         """All runs, index-major so an interrupted experiment has balanced treatments."""
+        from mocpp_app.geometry.structure import recorded_reading
         from mocpp_app.planners import get_planner
 
+        reading = recorded_reading(self.structure_info)
         out = []
         for index, t in itertools.product(range(self.runs), self.treatments):
             module = get_planner(t.planner).__module__
@@ -311,6 +314,7 @@ class Experiment:
                     index=index,
                     termination=termination_spec(t.planner, t.params),
                     planner_module=None if module.startswith("mocpp_app.") else module,
+                    reading=reading,
                 )
             )
         return out
@@ -342,6 +346,14 @@ def prepare(exp: Experiment) -> Experiment:
         new_sha = (exp.structure_info or {}).get("sha256")
         if old_sha and new_sha and old_sha != new_sha:
             raise MocppError(f"{exp.out} holds an experiment on another structure; use a new --out")
+        from mocpp_app.geometry.structure import recorded_reading
+
+        was, now = recorded_reading(old.get("structure")), recorded_reading(exp.structure_info)
+        if old_sha and new_sha and was != now:
+            raise MocppError(
+                f"{exp.out} holds an experiment on this mesh read with --units {was['units']} --up-axis"
+                f" {was['up_axis']}; give the same, or use a new --out"
+            )
         if _settings_core(old.get("settings") or {}) != _settings_core(exp.settings):
             raise MocppError(f"{exp.out} holds an experiment with other model settings; use a new --out")
         known = {t["name"]: t for t in old.get("treatments", [])}
