@@ -50,3 +50,23 @@ def wait(cond, timeout: float = 60.0, step: float = 0.02) -> None:
             return
         time.sleep(step)
     raise AssertionError("timed out")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def only_the_builtin_planners(request):
+    """Planners registered by a test module (test_experiment's tiny planner registers on import, at
+    collection) are seen only by that module's tests: every other module, the workbench's planner
+    list included, sees mocpp's own planners and nothing else."""
+    from mocpp_app.planners import load_planners
+    from mocpp_app.planners.base import PLANNERS
+
+    load_planners()
+    saved = dict(PLANNERS)
+    module = request.module.__name__
+    PLANNERS.clear()
+    PLANNERS.update(
+        {k: v for k, v in saved.items() if v.__module__.startswith("mocpp_app.") or v.__module__ == module}
+    )
+    yield
+    PLANNERS.clear()
+    PLANNERS.update(saved)
