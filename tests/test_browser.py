@@ -177,7 +177,8 @@ def canvas_pixels(pg) -> np.ndarray:
     from PIL import Image
 
     box = pg.locator("canvas").first.bounding_box()
-    png = pg.screenshot(clip={"x": box["x"], "y": box["y"], "width": 900, "height": box["height"]})
+    width = min(900, box["width"])
+    png = pg.screenshot(clip={"x": box["x"], "y": box["y"], "width": width, "height": box["height"]})
     return np.asarray(Image.open(BytesIO(png)).convert("RGB"), dtype=np.int16)
 
 
@@ -211,9 +212,14 @@ def test_run_streams_fronts_and_survives_reload(page, bench):
     for name, value in NSGA.items():
         bench.planner_controls.handles["nsga2"][name].value = value
     page.get_by_role("tab", name="Run").click()
+    t_start = time.perf_counter()
     page.get_by_role("button", name="Start").click()
     wait(lambda: bench.state.running(), timeout=10)
     entry = bench.state.running()[0]
+    page.wait_for_function("window.__fronts.length >= 1", timeout=90000)
+    first_front_ms = 1000 * (time.perf_counter() - t_start)
+    print(f"\nbenchmark: Start -> first front drawn in the page: {first_front_ms:.0f} ms")
+    page.get_by_text("% · about", exact=False).first.wait_for()  # percent and time left while running
     wait(lambda: entry.updates >= 3, timeout=60)
     page.wait_for_function("window.__fronts.length >= 2", timeout=90000)
     streamed = page.evaluate("window.__fronts.length")
@@ -230,6 +236,39 @@ def test_run_streams_fronts_and_survives_reload(page, bench):
     after_reload = page.evaluate("window.__fronts.length")
     print(f"\ndistinct fronts drawn in the page: {streamed} before the reload, {after_reload} after it")
     assert bench.publisher.sent >= 3
+
+
+CHART_BOXES = """() => {
+  const el = document.querySelector('.js-plotly-plot');
+  const plot = el.querySelector('.nsewdrag') || el.querySelector('.bglayer rect');
+  const legend = el.querySelector('.legend');
+  const xtitle = el.querySelector('.xtitle');
+  const box = (n) => { if (!n) return null; const r = n.getBoundingClientRect();
+                       return [r.left, r.top, r.right, r.bottom]; };
+  return {chart: box(el), plot: box(plot), legend: box(legend), xtitle: box(xtitle),
+          xrange: el._fullLayout.xaxis.range};
+}"""
+
+
+def test_front_chart_is_large_legend_clear_of_axes_and_zooms(page, bench):
+    """Issue 16: the front is a large chart of its own (not a corner of the controls), its legend
+    never covers the axes, and the near-complete corner is one click away."""
+    settled_chart(page)
+    boxes = page.evaluate(CHART_BOXES)
+    left, top, right, bottom = boxes["chart"]
+    assert right - left >= 420 and bottom - top >= 290, boxes["chart"]
+    assert top < 300, "the chart must be visible without scrolling"
+    assert boxes["legend"] is not None and boxes["legend"][3] <= boxes["plot"][1] + 1, boxes
+    assert boxes["xtitle"][1] >= boxes["plot"][3] - 1
+    page.get_by_role("button", name="near-complete corner").click()
+    page.wait_for_function(
+        "document.querySelector('.js-plotly-plot')._fullLayout.xaxis.range[1] < 0.9", timeout=20000
+    )
+    best = min(p["coverage_score"] for p in bench.state.latest_run().front_plans())
+    lo, hi = page.evaluate(CHART_BOXES)["xrange"]
+    assert lo <= best <= hi and hi - lo < 0.2
+    page.get_by_role("button", name="whole front").click()
+    page.wait_for_function("document.querySelector('.js-plotly-plot')._fullLayout.xaxis.range[1] > 1")
 
 
 def test_click_front_point_renders_plan(page, bench):
@@ -268,6 +307,8 @@ def test_click_front_point_renders_plan(page, bench):
     print("\nclick -> plan drawn (scene sent) / scores visible in the page / python-side share, ms:")
     for s, pg, py in latencies:
         print(f"  {s:.0f} / {pg:.0f} / {py:.0f}")
+    median = np.median([s for s, _, _ in latencies])
+    print(f"benchmark: click on the front -> plan drawn: median {median:.0f} ms")
     assert max(pg for _, pg, _ in latencies) < 15000  # generous: CI machines are shared
 
 
@@ -295,6 +336,48 @@ def test_export_plan_scores_match_evaluate(page, bench, tmp_path):
     info.value.save_as(run_path)
     run = json.loads(run_path.read_text())
     assert run["format"] == "mocpp-run/1" and run["plans"]
+
+
+def test_mission_download_and_refine_this_plan(page, bench, tmp_path):
+    """Issue 15: the shown plan as a QGroundControl mission, summary shown, origin kept with the
+    session; issue 17: Refine this plan adds a cheaper plan to the run and selects it."""
+    shown = bench._shown
+    page.get_by_text("Mission export", exact=True).first.click()
+    label = page.get_by_text("origin lat, lon, alt", exact=True).first
+    origin = label.locator("xpath=ancestor::div[.//input][1]//input").first
+    origin.fill("63.4305, 10.3951, 5")
+    origin.press("Enter")
+    wait(lambda: bench.mission.origin_in.value.startswith("63.4305"), timeout=10)
+    with page.expect_download() as info:
+        page.get_by_role("button", name="Download mission").click()
+    path = tmp_path / "mission.plan"
+    info.value.save_as(path)
+    doc = json.loads(path.read_text())
+    assert doc["fileType"] == "Plan" and info.value.suggested_filename.endswith(".plan")
+    nav = [it for it in doc["mission"]["items"] if it["command"] == 16]
+    assert len(nav) == len(bench.state.selection.plan["waypoints"])
+    page.get_by_text("mission qgc:", exact=False).first.wait_for()
+    kept = json.loads((bench.state.sessions.root / shown[0] / "mission.json").read_text())
+    assert kept["origin"].startswith("63.4305")
+    dismiss_notifications(page)
+    page.get_by_text("Download mission", exact=True).first.scroll_into_view_if_needed()
+    time.sleep(0.5)
+    page.screenshot(path=str(SHOTS / "workbench-mission.png"))
+
+    entry = bench.state.runs[shown[0]]
+    source = bench.state.selection.plan
+    n_before = len(entry.plans())
+    bench.refine_secs.value = 6.0
+    page.get_by_role("button", name="Refine this plan").click()
+    page.get_by_text("refined plan", exact=False).first.wait_for(timeout=60000)
+    job = bench.state.refining
+    assert job.status == "done", job.error
+    wait(lambda: bench._shown == (entry.key, bench.state.selection.uid), timeout=30)
+    sel = bench.state.selection
+    assert sel.plan_id == job.plan_id and len(entry.plans()) == n_before + 1
+    assert sel.plan["energy"] <= source["energy"] + 1e-9
+    assert sel.plan["coverage_score"] <= source["coverage_score"] + 1e-6
+    page.get_by_text(f"plan {job.plan_id} ", exact=False).first.wait_for()
 
 
 def test_compare_two_runs_and_inspect_the_second(page, bench):
@@ -327,6 +410,15 @@ def test_compare_two_runs_and_inspect_the_second(page, bench):
     page.get_by_text("hypervolume reference point", exact=False).first.scroll_into_view_if_needed()
     time.sleep(0.8)
     page.screenshot(path=str(SHOTS / "workbench-compare.png"))
+    # the table fits its panel: no column cut off, no horizontal scrolling (issue 16)
+    fit = page.evaluate("""() => {
+      const t = Array.from(document.querySelectorAll('table')).find(t => t.innerText.includes('HV'));
+      const r = t.getBoundingClientRect();
+      const p = document.querySelector('.js-plotly-plot').getBoundingClientRect();
+      return [t.scrollWidth, t.clientWidth, r.right, p.right + 20, t.innerText];
+    }""")
+    assert fit[0] <= fit[1] + 1 and fit[2] <= fit[3], fit
+    assert second.key[-6:] in fit[4] and first.key[-6:] in fit[4]
     page.get_by_role("tab", name="Sessions").click()
     page.get_by_text("2 session(s)", exact=False).first.wait_for()
 
@@ -359,3 +451,28 @@ def test_upload_over_the_limit_is_refused_at_once(page, bench, tmp_path):
     finally:
         bench.filter.max_upload_bytes = limit
     assert bench.state.structure.name == "sphere"
+
+
+def test_reachable_coverage_engine_line_and_small_screen(page, bench):
+    """Issue 16/22: the reachable coverage is said beside the structure (computed in the background),
+    the engine line is in About; the front and the compare table stay whole on 1280x720."""
+    wait(lambda: (bench.state.reachable or {}).get("status") in ("ready", "failed"), timeout=120)
+    assert bench.state.reachable["status"] == "ready", bench.state.reachable
+    page.get_by_role("tab", name="Structure").click()
+    page.get_by_text("reachable coverage:", exact=False).first.wait_for()
+    frac = bench.state.reachable["fraction"]
+    page.get_by_text(f"{100 * frac:.1f} %", exact=False).first.wait_for()
+    page.get_by_text("About this machine", exact=True).first.click()
+    page.get_by_text("engine", exact=False).first.wait_for()
+    print(f"\nreachable coverage of the sphere at 64 px: {100 * frac:.2f} %; {bench.engine_line}")
+
+    page.set_viewport_size({"width": 1280, "height": 720})
+    try:
+        time.sleep(1.5)
+        boxes = page.evaluate(CHART_BOXES)
+        left, top, right, bottom = boxes["chart"]
+        assert right - left >= 420 and bottom <= 720, boxes["chart"]
+        dismiss_notifications(page)
+        page.screenshot(path=str(SHOTS / "workbench-1280x720.png"))
+    finally:
+        page.set_viewport_size({"width": 1400, "height": 900})

@@ -19,6 +19,14 @@ import plotly.graph_objects as go
 
 from mocpp_app.app.state import RunEntry, WorkbenchState
 
+PLANNER_NAMES = {
+    "nsga2": "NSGA-II",
+    "moead": "MOEA/D",
+    "circling": "circling sweeps",
+    "sampling": "sampling + tour IP",
+    "refine": "refined",
+}
+
 
 def _customdata(key: str, uids: list[str], obj: np.ndarray) -> list[list[Any]]:
     return [[key, u, round(float(c), 6), round(float(e), 6)] for u, (c, e) in zip(uids, obj)]
@@ -26,7 +34,7 @@ def _customdata(key: str, uids: list[str], obj: np.ndarray) -> list[list[Any]]:
 
 def run_traces(entry: RunEntry) -> list[go.Scatter]:
     """Front (line + markers) and population (faint markers) of one run; points carry their plan's uid."""
-    label = f"{entry.planner}{' seeded' if entry.params.get('seeded') else ''} · {entry.key[-6:]}"
+    label = run_label(entry)
     plans = entry.plans()
     if entry.active and entry.live:
         order = sorted(range(len(entry.live)), key=lambda i: entry.live[i].objectives)
@@ -77,8 +85,37 @@ def run_traces(entry: RunEntry) -> list[go.Scatter]:
     ]
 
 
-def front_figure(state: WorkbenchState) -> tuple[go.Figure, list[str]]:
-    """The chart of every comparable run, and the keys of the runs drawn.
+NEAR_COMPLETE_SPAN = 0.1  # the near-complete zoom shows coverage scores up to the best + this
+
+
+def near_complete_ranges(traces: list[go.Scatter]) -> tuple[list[float], list[float]] | None:
+    """Axis ranges of the near-complete corner: coverage scores from the best shown to the best +
+    NEAR_COMPLETE_SPAN, energies up to the dearest front plan there (None when nothing is drawn)."""
+    xs, ys = [], []
+    for t in traces:
+        if t.mode == "lines+markers" and t.x:
+            xs.extend(t.x)
+            ys.extend(t.y)
+    if not xs:
+        return None
+    x, y = np.asarray(xs, float), np.asarray(ys, float)
+    lo = float(x.min())
+    hi = lo + NEAR_COMPLETE_SPAN
+    inside = y[x <= hi]
+    top = float(inside.max()) if len(inside) else float(y.max())
+    pad_x = 0.04 * NEAR_COMPLETE_SPAN
+    return [lo - pad_x, hi + pad_x], [max(0.0, float(inside.min()) * 0.9) if len(inside) else 0.0, top * 1.06]
+
+
+def run_label(entry: RunEntry) -> str:
+    """What the legend and the tables call a run: planner (plain words) and the tail of its id."""
+    seeded = " seeded" if entry.params.get("seeded") else ""
+    return f"{PLANNER_NAMES.get(entry.planner, entry.planner)}{seeded} · {entry.key[-6:]}"
+
+
+def front_figure(state: WorkbenchState, zoom: str = "all") -> tuple[go.Figure, list[str]]:
+    """The chart of every comparable run, and the keys of the runs drawn; `zoom` "near" shows the
+    near-complete corner (where the plans worth flying are), "all" the whole front.
 
     A run whose data cannot be drawn is left out (its error says why), never the whole chart."""
     runs = state.comparable()
@@ -110,13 +147,18 @@ def front_figure(state: WorkbenchState) -> tuple[go.Figure, list[str]]:
                 )
             )
     fig = go.Figure(traces)
+    xrange, yaxis = [-0.03, 1.03], {"rangemode": "tozero", "autorange": True}
+    ranges = near_complete_ranges(traces) if zoom == "near" else None
+    if ranges is not None:
+        xrange, yaxis = ranges[0], {"range": ranges[1], "autorange": False}
     fig.update_layout(
-        margin={"l": 50, "r": 10, "t": 10, "b": 40},
+        # The legend sits above the plot area (never over an axis or its title).
+        margin={"l": 56, "r": 12, "t": 34 + 18 * max(0, (len(keys) - 1) // 2), "b": 44},
         hovermode="closest",
         clickmode="event",
-        xaxis={"title": {"text": "coverage score (0 = complete)"}, "range": [-0.03, 1.03]},
-        yaxis={"title": {"text": "energy"}, "rangemode": "tozero"},
-        legend={"orientation": "h", "y": -0.25, "font": {"size": 10}},
+        xaxis={"title": {"text": "coverage score (0 = complete)"}, "range": xrange},
+        yaxis={"title": {"text": "energy"}, **yaxis},
+        legend={"orientation": "h", "x": 0, "y": 1.0, "yanchor": "bottom", "font": {"size": 11}},
         showlegend=bool(keys),
         paper_bgcolor="white",
         plot_bgcolor="#f4f5f7",
@@ -137,6 +179,7 @@ class ChartPublisher:
         self.publish = publish
         self.interval = interval
         self.sent = 0  # figures sent (tests check streaming)
+        self.zoom = "all"  # "all" | "near" (the near-complete corner)
         self._seen = -1
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="chart-publisher", daemon=True)
@@ -154,7 +197,7 @@ class ChartPublisher:
             if version != self._seen:
                 self._seen = version
                 try:
-                    fig, keys = front_figure(self.state)
+                    fig, keys = front_figure(self.state, self.zoom)
                     self.publish(fig, keys)
                     self.sent += 1
                 except Exception:  # noqa: BLE001 - keep publishing later updates

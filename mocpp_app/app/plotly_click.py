@@ -51,17 +51,39 @@ _SCRIPT = r"""
     var row = node && node.parentElement ? node.parentElement : node;
     if (row && row.style.display !== "none") { row.style.display = "none"; }
   }
+  // The point of any visible run nearest the pointer in screen pixels (plotly's own pick prefers
+  // some traces over others, so a click on one run's point could select another run's plan).
+  function nearest(el, mev) {
+    if (!mev || !el._fullLayout || !el._fullLayout.xaxis) { return null; }
+    var fl = el._fullLayout, r = el.getBoundingClientRect();
+    var mx = mev.clientX - r.left - fl._size.l, my = mev.clientY - r.top - fl._size.t;
+    var best = null;
+    for (var i = 0; i < el.data.length; i++) {
+      var t = el.data[i];
+      if (!t.customdata || t.visible === false || t.visible === "legendonly") { continue; }
+      for (var j = 0; j < t.x.length; j++) {
+        var dx = fl.xaxis.l2p(t.x[j]) - mx, dy = fl.yaxis.l2p(t.y[j]) - my;
+        var d = dx * dx + dy * dy;
+        if (best === null || d < best[3]) { best = [i, j, t.customdata[j], d]; }
+      }
+    }
+    if (best) { best[3] = Math.sqrt(best[3]); }
+    return best;
+  }
   function bind() {
     var plots = document.querySelectorAll(".js-plotly-plot");
     for (var i = 0; i < plots.length; i++) {
       var el = plots[i];
       if (el.__mocppBound || typeof el.on !== "function") { continue; }
       el.__mocppBound = true;
-      el.on("plotly_click", function (ev) {
+      el.on("plotly_click", (function (plot) { return function (ev) {
         if (!ev || !ev.points || !ev.points.length) { return; }
         var pt = ev.points[0];
+        var best = null;
+        try { best = nearest(plot, ev.event); } catch (e) { best = null; }
+        if (best) { send({ c: best[0], p: best[1], d: best[2], px: best[3] }); return; }
         send({ c: pt.curveNumber, p: pt.pointNumber, d: pt.customdata === undefined ? null : pt.customdata });
-      });
+      }; })(el));
     }
     hide();
   }

@@ -16,6 +16,7 @@ from mocpp_app.geometry.structure import Structure
 NEUTRAL = (185, 188, 196)
 UNCOVERED = (222, 110, 84)
 COVERED = (72, 178, 104)
+UNREACHABLE = (128, 96, 200)  # no candidate waypoint sees it: no plan on this grid can
 GRID = (90, 140, 230)
 PATH = (30, 60, 200)
 COLLIDING = (230, 30, 30)
@@ -53,7 +54,7 @@ class SceneView:
         self.server = server
         self._lock = threading.Lock()
         self._structure: Structure | None = None
-        self._mesh = self._overlay = self._grid = self._box = None
+        self._mesh = self._overlay = self._grid = self._box = self._unreachable = None
         self._edges = self._waypoints = self._arrows = None
         self._offset_vertices: np.ndarray | None = None
         self.rendered_selection: int = 0  # id of the last selection drawn (for tests and latency)
@@ -82,6 +83,15 @@ class SceneView:
                 side="double",
                 visible=False,
             )
+            self._unreachable = self.server.scene.add_mesh_simple(
+                "/structure/unreachable",
+                v + normals * np.float32(2e-3 * max(structure.longest_side, 1e-6)),
+                f[:1],
+                color=UNREACHABLE,
+                flat_shading=True,
+                side="double",
+                visible=False,
+            )
             self._box = self.server.scene.add_line_segments(
                 "/structure/bbox",
                 box_segments(structure.bounds),
@@ -89,6 +99,18 @@ class SceneView:
                 thickness=1.5,
                 thickness_units="screen",
             )
+
+    def set_unreachable(self, reachable: np.ndarray | None) -> None:
+        """Colour the triangles no candidate waypoint can see (the third colour), or hide it."""
+        with self._lock:
+            if self._structure is None or self._unreachable is None:
+                return
+            mask = None if reachable is None else ~np.asarray(reachable, bool)
+            if mask is None or len(mask) != self._structure.triangles or not mask.any():
+                self._unreachable.visible = False
+                return
+            self._unreachable.faces = self._structure.faces[mask].astype(np.uint32)
+            self._unreachable.visible = True
 
     def set_grid(self, points: np.ndarray, spacing: float, visible: bool) -> None:
         with self._lock:

@@ -35,7 +35,7 @@ import viser
 from viser import _messages
 
 from mocpp_app.app.access import ConnectionGuard, guarded_server
-from mocpp_app.app.charts import ChartPublisher
+from mocpp_app.app.charts import PLANNER_NAMES, ChartPublisher
 from mocpp_app.app.controls import PlannerControls, SettingsControls
 from mocpp_app.app.inputs import ClientMessageFilter
 from mocpp_app.app.meshstore import MeshStore
@@ -65,6 +65,34 @@ SHARED_NOTE = (
     "selection. Start uses the values shown when it is pressed (once per press); each run keeps its "
     "own parameters, shown with it; Stop stops only the run named on it.</small>"
 )
+
+
+FRONT_WIDTH = 460  # px of the docked front panel
+ZOOMS = {"whole front": "all", "near-complete corner": "near"}
+
+
+def progress_words(
+    status: str, pct: float, frac: float | None, elapsed: float, generation: int, params: dict[str, Any]
+) -> str:
+    """ "running: 42 % · about 1 min 10 s left", "cancelled at generation 210 of 400", "finished"."""
+    total = params.get("generations")
+    if status == "running":
+        if frac is None or frac <= 0:
+            return "running"
+        left = elapsed * (1.0 - frac) / frac
+        return f"running: {pct:.0f} % · about {_duration(left)} left"
+    if status == "cancelled":
+        if total:
+            return f"cancelled at generation {generation} of {total}"
+        return f"cancelled at {pct:.0f} %"
+    return status
+
+
+def _duration(seconds: float) -> str:
+    seconds = max(0.0, float(seconds))
+    if seconds >= 60:
+        return f"{int(seconds // 60)} min {seconds % 60:.0f} s"
+    return f"{seconds:.0f} s"
 
 
 def _md_escape(text: str) -> str:
@@ -138,6 +166,7 @@ class Workbench:
     def _build_gui(self) -> None:
         gui = self.server.gui
         gui.configure_theme(control_width="large", show_share_button=False)
+        gui.main_panel.dock_right()  # the 3D view lies between the front (left) and the controls
         gui.add_markdown("**mocpp workbench** — multiobjective coverage path planning")
         self.error_md = gui.add_markdown("", visible=False)
         self.engine_notice = gui.add_markdown("", visible=False)
@@ -167,6 +196,8 @@ class Workbench:
                 self.units_dd.on_update(self._on_read_options)
                 self.up_dd.on_update(self._on_read_options)
             self.structure_md = gui.add_markdown("loading…")
+            frame = gui.add_button("Frame structure", icon=viser.Icon.FOCUS_CENTERED, hint="fill the view")
+            frame.on_click(self._on_frame)
             self.grid_cb = gui.add_checkbox("show grid", True, hint="draw the candidate waypoints")
             self.grid_cb.on_update(lambda _e: self.scene.set_grid_visible(self.grid_cb.value))
             with gui.add_folder("Model settings", expand_by_default=False):
@@ -195,7 +226,6 @@ class Workbench:
             self.open_btn = gui.add_button("Open session", icon=viser.Icon.FOLDER_OPEN)
             self.open_btn.on_click(self._on_open_session)
             self.sessions_md = gui.add_markdown(f"folder: `{self.state.sessions.root}`")
-        self.chart = gui.add_plotly(go.Figure(), aspect=0.75, config={"displayModeBar": False})
         with gui.add_folder("Inspect"):
             self.step_slider = gui.add_slider("front plan", min=0, max=1, step=1, initial_value=0)
             self.step_slider.on_update(self._on_slider)
@@ -227,10 +257,26 @@ class Workbench:
             lambda: self.state.structure,
             lambda fn: self.executor.submit(self._guarded, fn),
         )
-        with gui.add_folder("Compare runs"):
-            self.compare_md = gui.add_markdown("no runs yet")
+        self._build_front_panel(gui)
         self.bridge = PlotlyClickBridge(self.server, self._on_chart_click, self._on_arrow_key)
         self._refresh_sessions()
+
+    def _build_front_panel(self, gui: viser.GuiApi) -> None:
+        """The Pareto front and the comparison in their own wide panel, docked left: the chart is
+        what the product is about, so it gets FRONT_WIDTH px instead of a corner of the controls."""
+        self.front_panel = gui.add_panel()
+        with self.front_panel.add_tab("Pareto front", viser.Icon.CHART_DOTS):
+            self.zoom_bg = gui.add_button_group("zoom", list(ZOOMS))
+            self.zoom_bg.on_click(self._on_zoom)
+            self.chart = gui.add_plotly(go.Figure(), aspect=0.7, config={"displayModeBar": False})
+            gui.add_markdown("<small>click a point to fly that plan; ← → step along the front</small>")
+            self.compare_md = gui.add_markdown("no runs yet")
+        self.front_panel.dock_left()
+        self.front_panel.set_width(FRONT_WIDTH)
+
+    def _on_zoom(self, event: Any) -> None:
+        self.publisher.zoom = ZOOMS.get(event.target.value, "all")
+        self.state._bump()
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         """GUI and scene are shared and replayed by viser; only the camera is per client."""
@@ -240,11 +286,30 @@ class Workbench:
             self._frame_camera(client, structure)
 
     def _frame_camera(self, client: viser.ClientHandle, structure: Structure) -> None:
-        centre = structure.centre
-        r = 0.5 * float(np.linalg.norm(structure.extents)) + 4.0
-        client.camera.up_direction = (0.0, 0.0, 1.0)
-        client.camera.position = tuple(centre + np.array([0.55, -0.65, 0.5]) * 2.6 * r)
-        client.camera.look_at = tuple(centre)
+        """Look at the structure from above one corner, at the distance where its bounding sphere
+        just fits the narrower of the view's two angles (so it fills the 3D view)."""
+        centre = np.asarray(structure.centre, float)
+        radius = float(np.linalg.norm(structure.vertices - centre, axis=1).max()) or 1.0
+        cam = client.camera
+        try:
+            vfov, aspect = float(cam.fov), float(cam.aspect)
+        except Exception:  # noqa: BLE001 - a client that has not reported its camera yet
+            vfov, aspect = np.radians(50.0), 1.0
+        # The reported aspect may predate the docked panels' layout: never assume a wider view
+        # than the one left between the front panel and the controls.
+        aspect = min(aspect, 0.62)
+        half = min(vfov / 2, np.arctan(np.tan(vfov / 2) * max(aspect, 0.1)))
+        distance = 1.08 * radius / np.sin(max(half, 0.05))
+        direction = np.array([0.55, -0.65, 0.5]) / np.linalg.norm([0.55, -0.65, 0.5])
+        cam.up_direction = (0.0, 0.0, 1.0)
+        cam.position = tuple(centre + direction * distance)
+        cam.look_at = tuple(centre)
+
+    def _on_frame(self, event: Any) -> None:
+        with self.state.lock:
+            structure = self.state.structure
+        if structure is not None and event.client is not None:
+            self._frame_camera(event.client, structure)
 
     def _say_engine(self) -> None:
         """The engine line (issue 22) in About, and the slow-engine sentence as a notice at the top."""
@@ -413,6 +478,10 @@ class Workbench:
             self._update_structure_md()
         elif topic == "runs":
             self._refresh_sessions()
+        elif topic == "reachable":
+            self.scene.set_unreachable(self.state.reachable_mask())
+            self._update_structure_md()
+            self._refresh_inspect_text(force=True)
 
     def _update_structure_md(self) -> None:
         with self.state.lock:
@@ -427,6 +496,7 @@ class Workbench:
             lines.append(f"grid: **{prob.grid.count} waypoints**, spacing {prob.grid.spacing:.3f} m")
         else:
             lines.append(f"grid: {status}…" if status == "building grid" else f"grid: {status}")
+        lines.append(self._reachable_words())
         if s.dropped_degenerate:
             lines.append(f"dropped {s.dropped_degenerate} zero-area triangles")
         if getattr(s, "units", "m") != "m" or getattr(s, "up_axis", "z") != "z":
@@ -435,6 +505,22 @@ class Workbench:
         if hint:
             lines.append(f"<span style='color:#b26a00'>{_md_escape(hint)}; or pick them below</span>")
         self.structure_md.content = "  \n".join(lines)
+
+    def _reachable_words(self) -> str:
+        with self.state.lock:
+            r = dict(self.state.reachable or {})
+            current = r.get("token") == self.state._build_token
+        if not r or not current:
+            return "reachable coverage: after the grid"
+        if r["status"] == "computing":
+            took = time.monotonic() - r["started"]
+            return f"reachable coverage: computing in the background ({took:.0f} s)…"
+        if r["status"] == "failed":
+            return f"reachable coverage: not computed ({_md_escape(r['error'])})"
+        return (
+            f"reachable coverage: **{100 * r['fraction']:.1f} %** of the area "
+            "(<span style='color:#8060c8'>■</span> no candidate waypoint sees the rest)"
+        )
 
     # -- runs ------------------------------------------------------------------------------------------
     async def _on_start(self, event: Any) -> None:
@@ -496,6 +582,10 @@ class Workbench:
         self._update_slider()
         self._refresh_inspect_text()
         self._update_refine()
+        with self.state.lock:
+            computing = (self.state.reachable or {}).get("status") == "computing"
+        if computing:
+            self._update_structure_md()
         self.export_run_btn.disabled = shown is None
 
     def _update_run_status(self, shown: RunEntry | None) -> None:
@@ -514,14 +604,17 @@ class Workbench:
             hv, gen, ev = shown.hypervolume, shown.generation, shown.evaluations
             frac, status, err, elapsed = shown.fraction, shown.status, shown.error, shown.elapsed_s
             nfront, who, params = len(shown.front), shown.started_by, shown.describe()
-        self.progress.value = float(100.0 * (frac if frac is not None else (0.0 if shown.active else 1.0)))
+        pct = 100.0 * (frac if frac is not None else (0.0 if shown.active else 1.0))
+        self.progress.value = float(pct)
         self.progress.animated = bool(shown.active)
         others = len(running) - (1 if shown.active else 0)
         text = (
-            f"**{shown.planner}** `{shown.key}` — {status}"
+            f"**{PLANNER_NAMES.get(shown.planner, shown.planner)}** `{shown.key}` — "
+            + progress_words(status, pct, frac, elapsed, gen, shown.params)
             + (f" (started by browser {who})" if who is not None else "")
             + f"  \n{_md_escape(params)}  \n"
-            f"generation {gen} · evaluations {ev} · hypervolume {hv:.3f} · front {nfront} · {elapsed:.1f} s"
+            f"generation {gen} · evaluations {ev} · hypervolume {hv:.3f} (at this run's own reference point)"
+            f" · front {nfront} · {elapsed:.1f} s"
         )
         if others > 0:
             text += f"  \n{others} other run(s) running (select one of their plans to show and stop it)"
@@ -530,23 +623,40 @@ class Workbench:
         self.run_md.content = text
 
     def _update_compare(self) -> None:
+        """One row per run of this structure, all at one reference point (said under the table);
+        runs made with other model settings are marked †, with the settings that differ."""
         rows, ref = self.state.comparison_rows()
         if not rows:
             self.compare_md.content = "no runs on this structure yet"
             return
+        best = min((r["best_coverage"] for r in rows if r["best_coverage"] is not None), default=None)
+        near = None if best is None else round(best + 0.01, 4)
         lines = [
-            "| run | planner | status | hypervolume | evaluations | runtime (s) | front |",
+            f"| run | front | HV | best cov. | cheapest ≤ {near if near is not None else '–'} | evals | s |",
             "|---|---|---|---|---|---|---|",
         ]
+        notes = []
         for r in rows:
-            seeded = " seeded" if r["seeded"] else ""
+            pts = np.asarray(r["front_points"], float).reshape(-1, 2)
+            ok = pts[:, 0] <= near if near is not None else np.zeros(len(pts), bool)
+            cheap = pts[ok, 1].min() if ok.any() else None
+            mark = ""
+            if r["settings_differ"]:
+                mark = " †"
+                notes.append(f"† `{r['key'][-6:]}`: other model settings ({', '.join(r['settings_differ'])})")
+            planner = PLANNER_NAMES.get(r["planner"], r["planner"]) + (" seeded" if r["seeded"] else "")
+            status = "" if r["status"] in ("finished", "reopened") else f" ({r['status']})"
+            bc = "–" if r["best_coverage"] is None else f"{r['best_coverage']:.3f}"
             lines.append(
-                f"| <span style='color:{r['colour']}'>●</span> `{r['key'][-6:]}` "
-                f"| {_md_escape(r['planner'])}{seeded} "
-                f"| {r['status']} | {r['hypervolume']:.3f} | {r['evaluations']} | {r['runtime_s']:.1f} "
-                f"| {r['front']} |"
+                f"| <span style='color:{r['colour']}'>●</span> {_md_escape(planner)}{status} "
+                f"`{r['key'][-6:]}`{mark} | {r['front']} | {r['hypervolume']:.2f} | {bc} "
+                f"| {'–' if cheap is None else f'{cheap:.1f}'} | {r['evaluations']} | {r['runtime_s']:.0f} |"
             )
-        lines.append(f"\nhypervolume reference point ({ref[0]:.3g}, {ref[1]:.4g})")
+        lines.append(
+            f"\nAll hypervolumes (HV) at one reference point: coverage score {ref[0]:.3g}, energy "
+            f"{ref[1]:.4g} (hypervolume reference point). cov. = coverage score (0 = complete)."
+        )
+        lines += [f"  \n{n}" for n in notes]
         self.compare_md.content = "\n".join(lines)
 
     def _update_slider(self) -> None:
@@ -666,9 +776,18 @@ class Workbench:
             )
         if sel.message:
             lines.append(_md_escape(sel.message))
-        lines.append(
-            "<span style='color:#48b268'>■</span> covered · <span style='color:#de6e54'>■</span> uncovered"
-        )
+        legend = "<span style='color:#48b268'>■</span> covered · <span style='color:#de6e54'>■</span> missed"
+        with self.state.lock:
+            r = self.state.reachable or {}
+        if r.get("status") == "ready":
+            frac = r["fraction"]
+            covered = 1 - p["coverage_score"]
+            lines.append(
+                f"reachable from the grid: {100 * frac:.1f} % · this plan covers "
+                f"{100 * covered / frac if frac > 0 else 0:.1f} % of that"
+            )
+            legend += " · <span style='color:#8060c8'>■</span> not reachable from the grid"
+        lines.append(legend)
         return "  \n".join(lines)
 
     # -- export -------------------------------------------------------------------------------------------

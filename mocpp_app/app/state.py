@@ -34,7 +34,10 @@ from mocpp_app.problem import InspectionProblem
 from mocpp_app.runs import SessionStore, plan_file, plan_to_dict
 from mocpp_app.settings import ModelSettings
 
-PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2")
+PALETTE = (
+    "#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e",
+    "#17becf", "#8c564b", "#e377c2", "#bcbd22", "#393b79",
+)  # fmt: skip
 DEFAULT_REFERENCE = (1.01, 215.0)
 START_GUARD_S = 1.5  # a second Start within this time of an accepted one is a double click
 
@@ -195,6 +198,7 @@ class WorkbenchState:
         self.runs: dict[str, RunEntry] = {}
         self.selection: Selection | None = None
         self.refining: RefineJob | None = None
+        self.reachable: dict[str, Any] | None = None  # {token, status, fraction, mask, seconds, error}
         self.version = 0  # bumped whenever something the chart shows changes
         self._problems: dict[tuple, InspectionProblem] = {}
         self._inspector = ThreadPoolExecutor(max_workers=1, thread_name_prefix="workbench-inspector")
@@ -229,9 +233,10 @@ class WorkbenchState:
                 self._problems[key] = prob
             return prob
 
-    def sibling_problem(self, base: InspectionProblem) -> InspectionProblem:
+    def sibling_problem(self, base: InspectionProblem, workers: int | None = None) -> InspectionProblem:
         """A problem like `base` for use on another thread: own engine, shared edge cache and grid."""
-        prob = InspectionProblem(base.structure, base.settings, engine=self.engine, workers=self.workers)
+        n = self.workers if workers is None else workers
+        prob = InspectionProblem(base.structure, base.settings, engine=self.engine, workers=n)
         prob.cache = base.cache
         prob.__dict__["grid"] = base.grid  # the cached_property's slot: same grid, not rebuilt
         return prob
@@ -288,6 +293,51 @@ class WorkbenchState:
             self.grid_status = "ready"
             self.version += 1
         self._notify("grid")
+        threading.Thread(target=self.compute_reachable, args=(token,), name="reachable", daemon=True).start()
+
+    def compute_reachable(self, token: int) -> None:
+        """The structure's reachable coverage (what no candidate waypoint can see), after the grid;
+        slow on big meshes (cached on disk by coverage.reachable): run it in its own thread."""
+        with self.lock:
+            base = self.problem
+            if base is None or token != self._build_token:
+                return
+            self.reachable = {"token": token, "status": "computing", "started": time.monotonic()}
+            self.version += 1
+        self._notify("reachable")
+        prob = None
+        try:
+            try:
+                from mocpp_app.coverage.reachable import reachable_coverage
+            except ImportError:  # pragma: no cover - before the move to coverage/
+                from mocpp_app.coverage.reachable import reachable_coverage
+            # Worker processes: moderngl holds the GIL, and one long batch in a server thread would
+            # freeze the page (and every run's thread) until it is done.
+            prob = self.sibling_problem(base, workers=max(2, self.workers))
+            fraction, mask = reachable_coverage(prob)
+            result = {"status": "ready", "fraction": float(fraction), "mask": np.asarray(mask, bool)}
+        except Exception as exc:  # noqa: BLE001 - said in the page; inspection works without it
+            if not isinstance(exc, MocppError):
+                traceback.print_exc()
+            result = {"status": "failed", "error": _one_line(exc)}
+        finally:
+            if prob is not None:
+                with contextlib.suppress(Exception):
+                    prob.close()
+        with self.lock:
+            if token != self._build_token:
+                return
+            started = self.reachable.get("started", time.monotonic()) if self.reachable else time.monotonic()
+            self.reachable = {"token": token, "seconds": time.monotonic() - started, **result}
+            self.version += 1
+        self._notify("reachable")
+
+    def reachable_mask(self) -> np.ndarray | None:
+        with self.lock:
+            r = self.reachable
+            if r is None or r.get("status") != "ready" or r.get("token") != self._build_token:
+                return None
+            return r["mask"]
 
     def set_error(self, message: str) -> None:
         with self.lock:
@@ -295,6 +345,17 @@ class WorkbenchState:
         self._notify("error")
 
     # -- runs --------------------------------------------------------------------------------------
+    def _colour_for(self, key: str) -> str:
+        """A run's colour from its id (the same after a restart), moved on to the next colour only
+        when a run already shown has that one (lock held)."""
+        used = {e.colour for e in self.runs.values()}
+        start = int(hashlib.sha256(key.encode()).hexdigest()[:8], 16) % len(PALETTE)
+        for k in range(len(PALETTE)):
+            colour = PALETTE[(start + k) % len(PALETTE)]
+            if colour not in used:
+                return colour
+        return PALETTE[start]
+
     def planners(self) -> dict[str, type]:
         return dict(load_planners())
 
@@ -315,7 +376,7 @@ class WorkbenchState:
                 planner=planner,
                 params=resolved,
                 seed=int(seed),
-                colour=PALETTE[len(self.runs) % len(PALETTE)],
+                colour=self._colour_for(key),
                 structure_sha=self.structure.sha256,
                 settings=self.settings.to_dict(),
                 problem=self.problem,
@@ -464,7 +525,7 @@ class WorkbenchState:
                 planner=str(planner.get("name", "?")),
                 params=dict(planner.get("params") or {}),
                 seed=int(planner.get("seed") or 0),
-                colour=PALETTE[len(self.runs) % len(PALETTE)],
+                colour=self._colour_for(session_id),
                 structure_sha=str(run["structure"].get("sha256", "")),
                 settings=dict(run.get("settings") or {}),
                 status="reopened",
@@ -816,6 +877,7 @@ class WorkbenchState:
         ref = np.max(np.array(refs or [DEFAULT_REFERENCE], float), axis=0)
         rows = []
         with self.lock:
+            current = self.settings.to_dict()
             for e in runs:
                 try:
                     front = np.asarray(e.front, float).reshape(-1, 2)
@@ -836,6 +898,14 @@ class WorkbenchState:
                         "evaluations": e.evaluations,
                         "runtime_s": e.elapsed_s,
                         "front": len(front),
+                        "front_points": front.tolist(),
+                        "best_coverage": float(front[:, 0].min()) if len(front) else None,
+                        "params": dict(e.params),
+                        "seed": e.seed,
+                        # model settings of this run that differ from the ones shown now
+                        "settings_differ": sorted(
+                            k for k, v in e.settings.items() if k in current and current[k] != v
+                        ),
                     }
                 )
         return rows, tuple(float(x) for x in ref)
