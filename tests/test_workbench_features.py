@@ -140,3 +140,32 @@ def test_refine_adds_a_better_plan_to_the_run_and_selects_it(bench, circling):
 def test_engine_line_is_shown(bench):
     wait(lambda: bench.engine_line != "", timeout=30)
     assert "engine" in bench.engine_line and "engine" in bench.about_md.content
+
+
+def test_sessions_table_and_stable_colours(bench, circling):
+    """Issue 16: the sessions list says structure, planner, status, date, front size and hypervolume;
+    a run's colour comes from its id, so a new server shows it in the same colour."""
+    bench._refresh_sessions()
+    text = bench.sessions_md.content
+    row = next(line for line in text.splitlines() if circling.key[-6:] in line)
+    front = sum(1 for p in bench.state.sessions.load(circling.key)["plans"] if p["nondominated"])
+    assert "sphere" in row and "circling sweeps" in row and "done" in row and f"| {front} |" in row
+    assert circling.key[:4] in row  # the date
+    from mocpp_app.app.state import WorkbenchState
+
+    other = WorkbenchState(bench.state.sessions, SMALL)
+    try:
+        assert other.reopen(circling.key).colour == circling.colour
+    finally:
+        other.close()
+
+
+def test_progress_words():
+    from mocpp_app.app.server import progress_words
+
+    assert progress_words("cancelled", 52.5, 0.525, 10.0, 210, {"generations": 400}) == (
+        "cancelled at generation 210 of 400"
+    )
+    assert progress_words("running", 25.0, 0.25, 10.0, 100, {"generations": 400}) == (
+        "running: 25 % · about 30 s left"
+    )

@@ -69,6 +69,7 @@ SHARED_NOTE = (
 
 FRONT_WIDTH = 460  # px of the docked front panel
 ZOOMS = {"whole front": "all", "near-complete corner": "near"}
+SESSIONS_SHOWN = 12  # rows of the sessions table
 
 
 def progress_words(
@@ -144,6 +145,7 @@ class Workbench:
         self._front_keys: list[str] = []
         self._select_lock = threading.Lock()
         self._sessions_lock = threading.Lock()
+        self._session_rows: dict[tuple, str] = {}
         self._start_pending = False
         self._last_start = 0.0
         self._stop_key: str | None = None
@@ -889,7 +891,47 @@ class Workbench:
         text = f"{len(ids)} session(s) in `{_md_escape(str(self.state.sessions.root))}`"
         if bad:
             text += f"  \n{len(bad)} unreadable, not listed; first: {_md_escape(str(bad[0][1])[:160])}"
+        rows = [self._session_row(sid) for sid in ids[:SESSIONS_SHOWN]]
+        rows = [r for r in rows if r]
+        if rows:
+            text += (
+                "\n\n| session | structure | planner | status | front | HV |\n|---|---|---|---|---|---|\n"
+                + "\n".join(rows)
+            )
+            if len(ids) > SESSIONS_SHOWN:
+                text += f"\n\n(newest {SESSIONS_SHOWN} shown; all are in the list above)"
         self.sessions_md.content = text
+
+    def _session_row(self, sid: str) -> str:
+        """One line of the sessions table (cached by the run file's mtime and size)."""
+        try:
+            st = self.state.sessions.path(sid).stat()
+        except (MocppError, OSError):
+            return ""
+        key = (sid, st.st_mtime_ns, st.st_size)
+        row = self._session_rows.get(key)
+        if row is None:
+            try:
+                run = self.state.sessions.load(sid)
+            except MocppError:
+                return ""
+            planner = run["planner"].get("name", "?")
+            running = sid in self._running_keys()
+            status = "cancelled" if run.get("cancelled") else ("running" if running else "done")
+            front = sum(1 for p in run["plans"] if p.get("nondominated"))
+            hv = run.get("hypervolume")
+            when = f"{sid[:4]}-{sid[4:6]}-{sid[6:8]} {sid[9:11]}:{sid[11:13]}" if sid[:8].isdigit() else "?"
+            row = (
+                f"| {when} `{sid[-6:]}` | {_md_escape(str(run['structure'].get('name', '?'))[:24])} "
+                f"| {_md_escape(PLANNER_NAMES.get(planner, planner))} | {status} | {front} "
+                f"| {'–' if hv is None else f'{hv:.2f}'} |"
+            )
+            if status != "running":
+                self._session_rows[key] = row
+        return row
+
+    def _running_keys(self) -> set[str]:
+        return {e.key for e in self.state.running()}
 
     def _on_open_session(self, event: Any) -> None:
         sid = self.sessions_dd.value
