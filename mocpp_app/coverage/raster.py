@@ -27,6 +27,15 @@ ties):
   read back and numpy marks the IDs found in it. No compute shaders or shader storage; the same
   passes, so back faces, depth ties and the near/far clip behave exactly as in ``single``.
 
+Quality limits (coverage/views.py: max incidence, max GSD) are applied per fragment in every mode, by
+programs made on first use (the unlimited programs stay as they are): the vertex shader passes the
+world position and the piece's face normal (a flat attribute: the vertex buffer is a triangle soup),
+the fragment shader gets distance along the ray and incidence from the camera position. ``single``,
+``culled`` and ``readback`` write ID 0 (nothing) where the nearest fragment does not count, but its
+depth always (it still hides what is behind it); ``prepass`` marks only counting fragments.
+`best_gsd` (compute modes) is the prepass with an atomicMin of the GSD's float bits (positive floats
+order as their bits) into a per-piece buffer.
+
 `auto` uses ``prepass`` or ``single`` where OpenGL 4.3 exists and ``readback`` otherwise
 (coverage/platform.py decides). moderngl holds the GIL: use one engine per process to use several cores.
 """
@@ -98,6 +107,75 @@ void main() {
     }
 }
 """
+# Quality (coverage/views.py `counts`): the same rule as views.counts, per fragment. No incidence limit:
+# cos_max 0; no GSD limit: max_gsd 0. gsd_scale = 1000 x the camera's pixel angle (mm per metre).
+QUALITY_VERTEX_SHADER = """
+#version 430
+in vec3 in_position;
+in vec3 in_normal;
+uniform mat4 mvp;
+out vec3 world;
+flat out vec3 normal;
+invariant gl_Position;
+void main() { world = in_position; normal = in_normal; gl_Position = mvp * vec4(in_position, 1.0); }
+"""
+QUALITY_RULE = """
+uniform vec3 eye;
+uniform float cos_max;
+uniform float max_gsd;
+uniform float gsd_scale;
+in vec3 world;
+flat in vec3 normal;
+float gsd_of(out bool ok) {
+    vec3 v = world - eye;
+    float dist = length(v);
+    float c = abs(dot(v, normal)) / dist;
+    ok = c >= cos_max && (max_gsd <= 0.0 || dist * gsd_scale <= max_gsd * c);
+    return dist * gsd_scale / c;
+}
+"""
+QUALITY_ID_FRAGMENT_SHADER = (
+    """
+#version 430
+uniform uint id_offset;
+out uint face_id;
+"""
+    + QUALITY_RULE
+    + """
+void main() {
+    bool ok;
+    gsd_of(ok);
+    face_id = ok ? uint(gl_PrimitiveID) + id_offset + 1u : 0u;
+}
+"""
+)
+QUALITY_MARK_FRAGMENT_SHADER = (
+    """
+#version 430
+layout(early_fragment_tests) in;
+uniform uint id_offset;
+uniform int want_gsd;
+layout(std430, binding = 1) buffer Seen { uint bits[]; };
+layout(std430, binding = 2) buffer Best { uint best[]; };
+"""
+    + QUALITY_RULE
+    + """
+void main() {
+    bool ok;
+    float gsd = gsd_of(ok);
+    if (!ok) return;
+    uint j = uint(gl_PrimitiveID) + id_offset;
+    uint m = 1u << (j & 31u);
+    if ((bits[j >> 5] & m) == 0u) atomicOr(bits[j >> 5], m);
+    if (want_gsd != 0) {
+        uint g = floatBitsToUint(min(gsd, 1e30));
+        if (g < best[j]) atomicMin(best[j], g);
+    }
+}
+"""
+)
+QUALITY_VERTEX_SHADER_330 = QUALITY_VERTEX_SHADER.replace("#version 430", "#version 330 core")
+QUALITY_ID_FRAGMENT_SHADER_330 = QUALITY_ID_FRAGMENT_SHADER.replace("#version 430", "#version 330 core")
 # Meshes with at most this many drawn pieces use the depth pre-pass (measured: sphere, 1344 pieces,
 # 7.0 -> 4.4 ms per frame, plan benchmark 99 -> 52 s; ssiv, 25884 pieces, 8.6 -> 10.2 ms with it).
 PREPASS_MAX_PIECES = 8192
@@ -136,9 +214,12 @@ def software_gl() -> bool:
     return platform.probe().software
 
 
-def perspective(tan_half: float, near: float, far: float) -> np.ndarray:
+def perspective(tan_half: float, near: float, far: float, tan_half_v: float | None = None) -> np.ndarray:
+    """`tan_half` horizontal; `tan_half_v` vertical (None: the same, a square image)."""
     m = np.zeros((4, 4))
     m[0, 0] = m[1, 1] = 1.0 / tan_half
+    if tan_half_v is not None:
+        m[1, 1] = 1.0 / tan_half_v
     m[2, 2] = -(far + near) / (far - near)
     m[2, 3] = -2.0 * far * near / (far - near)
     m[3, 2] = -1.0
@@ -223,6 +304,8 @@ class RasterEngine:
         self.chunk_radius = 0.5 * np.linalg.norm(hi - lo, axis=1)
 
         self._vbo = self.ctx.buffer(sorted_tri.astype("f4").tobytes())
+        self._sorted_faces = (np.asarray(vertices, dtype=np.float64), np.asarray(faces), parent[order])
+        self._quality: dict[str, tuple] = {}  # the limited programs, made on first use
         # Readback: 16-bit IDs (half the bytes to read) while piece IDs + 1 fit, else 32-bit.
         self._id_dtype = "u2" if self.n_pieces < 0xFFFF else "u4"
         if self.mode == "readback":
@@ -235,23 +318,68 @@ class RasterEngine:
             self._depth = self._program(DEPTH_FRAGMENT_SHADER)
             self._marking = self._program(MARK_FRAGMENT_SHADER)
         self._bits = self.ctx.buffer(reserve=4 * ((self.n_pieces + 31) // 32 + 1))
-        self._targets: dict[int, tuple] = {}  # resolution -> (ID texture or None, framebuffer)
+        self._targets: dict[tuple[int, int], tuple] = {}  # size -> (ID texture or None, framebuffer)
         self.frames_rendered = 0
 
     def _program(self, fragment_shader: str, vertex_shader: str = VERTEX_SHADER):
         prog = self.ctx.program(vertex_shader=vertex_shader, fragment_shader=fragment_shader)
         return prog, self.ctx.vertex_array(prog, [(self._vbo, "3f", "in_position")])
 
-    def _target(self, n: int):
-        if n not in self._targets:
-            depth = self.ctx.depth_texture((n, n))
-            if self.mode != "prepass":
-                ids = self.ctx.texture((n, n), 1, dtype=self._id_dtype if self.mode == "readback" else "u4")
-                fbo = self.ctx.framebuffer(color_attachments=[ids], depth_attachment=depth)
-                self._targets[n] = (ids, fbo)
+    def _quality_program(self, kind: str):
+        """A limited program (made on first use, with the per-vertex face normals it reads): "id" for
+        single/culled/readback, "mark" for prepass and best_gsd."""
+        if kind not in self._quality:
+            if "normals" not in self._quality:
+                vertices, faces, face_of = self._sorted_faces
+                tri = vertices[faces[face_of]]
+                n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+                n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+                self._quality["normals"] = (self.ctx.buffer(np.repeat(n, 3, axis=0).astype("f4").tobytes()),)
+            nbo = self._quality["normals"][0]
+            if kind == "id" and self.mode == "readback":
+                vs, fs = QUALITY_VERTEX_SHADER_330, QUALITY_ID_FRAGMENT_SHADER_330
             else:
-                self._targets[n] = (None, self.ctx.framebuffer(depth_attachment=depth))
-        return self._targets[n]
+                vs, fs = (
+                    QUALITY_VERTEX_SHADER,
+                    (QUALITY_ID_FRAGMENT_SHADER if kind == "id" else QUALITY_MARK_FRAGMENT_SHADER),
+                )
+            prog = self.ctx.program(vertex_shader=vs, fragment_shader=fs)
+            vao = self.ctx.vertex_array(prog, [(self._vbo, "3f", "in_position"), (nbo, "3f", "in_normal")])
+            self._quality[kind] = (prog, vao)
+            if kind == "mark" and not hasattr(self, "_depth"):
+                self._depth = self._program(DEPTH_FRAGMENT_SHADER)
+        return self._quality[kind]
+
+    @staticmethod
+    def _set_quality(program, views: CameraViews, k: int, want_gsd: bool = False) -> None:
+        prog = program[0]
+        max_inc, max_gsd = views.limits
+        prog["eye"].value = tuple(float(v) for v in views.eyes[k])
+        prog["cos_max"].value = float(np.cos(np.radians(max_inc))) if max_inc > 0 else 0.0
+        prog["max_gsd"].value = float(max_gsd)
+        prog["gsd_scale"].value = 1000.0 * views.camera.pixel_angle
+        if "want_gsd" in prog:
+            prog["want_gsd"].value = int(want_gsd)
+
+    def _target(self, size: int | tuple[int, int]):
+        """Depth (and ID) targets of an image `size` (width, height), or n for n x n."""
+        size = (size, size) if isinstance(size, int | np.integer) else tuple(int(v) for v in size)
+        if size not in self._targets:
+            depth = self.ctx.depth_texture(size)
+            if self.mode != "prepass":
+                ids = self.ctx.texture(size, 1, dtype=self._id_dtype if self.mode == "readback" else "u4")
+                fbo = self.ctx.framebuffer(color_attachments=[ids], depth_attachment=depth)
+                self._targets[size] = (ids, fbo)
+            else:
+                self._targets[size] = (None, self.ctx.framebuffer(depth_attachment=depth))
+        return self._targets[size]
+
+    def _depth_target(self, size: tuple[int, int]):
+        """A depth-only framebuffer (best_gsd in the ID-buffer modes)."""
+        key = ("depth", *size)
+        if key not in self._targets:
+            self._targets[key] = (None, self.ctx.framebuffer(depth_attachment=self.ctx.depth_texture(size)))
+        return self._targets[key]
 
     def _cull(self, views: CameraViews) -> tuple[np.ndarray, np.ndarray]:
         """For all K poses at once: which chunks can intersect each frustum (K, C) bool, and a pixel
@@ -260,19 +388,18 @@ class RasterEngine:
         A chunk is a sphere (centre c, radius r); at view depth z' in [max(z - r, near), min(z + r,
         far)] its points have x' in [x - r, x + r], which bounds x'/z' (and y'/z') from the sphere."""
         cam = views.camera
-        t, n = cam.tan_half_fov, cam.resolution
         v = self.chunk_centre[None, :, :] - views.eyes[:, None, :]  # (K, C, 3)
         r = self.chunk_radius[None, :]
         z = np.einsum("kcj,kj->kc", v, views.forward)
-        slack = r * np.sqrt(1.0 + t * t)
         ok = (z > cam.near - r) & (z < cam.far + r)
         z_lo = np.maximum(z - r, cam.near)
         z_hi = np.maximum(np.minimum(z + r, cam.far), z_lo)
         across = [np.einsum("kcj,kj->kc", v, axis) for axis in (views.right, views.up)]
-        for u in across:
-            ok &= np.abs(u) <= z * t + slack
+        axes = ((cam.tan_half_fov, cam.size[0]), (cam.tan_half_v, cam.size[1]))  # (tan half FOV, pixels)
+        for u, (t, _) in zip(across, axes):
+            ok &= np.abs(u) <= z * t + r * np.sqrt(1.0 + t * t)
         rect = np.empty((len(views), 4), dtype=np.int64)
-        for u, (lo_col, hi_col) in zip(across, ((0, 2), (1, 3))):
+        for u, (lo_col, hi_col), (t, n) in zip(across, ((0, 2), (1, 3)), axes):
             hi = np.where(u + r >= 0, (u + r) / z_lo, (u + r) / z_hi)
             lo = np.where(u - r <= 0, (u - r) / z_lo, (u - r) / z_hi)
             hi = np.where(ok, hi, -np.inf).max(axis=1, initial=-np.inf)
@@ -297,9 +424,15 @@ class RasterEngine:
         ctx.enable(moderngl.DEPTH_TEST)
         for group in views:
             cam = group.camera
-            ids, fbo = self._target(cam.resolution)
-            proj = perspective(cam.tan_half_fov, cam.near, cam.far)
+            ids, fbo = self._target(cam.size)
+            proj = perspective(cam.tan_half_fov, cam.near, cam.far, cam.tan_half_v)
             in_view, rects = self._cull(group)
+            if group.limited:
+                id_prog = self._quality_program("id" if self.mode != "prepass" else "mark")
+                marking = id_prog
+            else:
+                id_prog = getattr(self, "_id", None)
+                marking = getattr(self, "_marking", None)
             for k in range(len(group)):
                 chunks = np.flatnonzero(in_view[k])
                 self.frames_rendered += 1
@@ -309,15 +442,17 @@ class RasterEngine:
                 runs = self._runs(chunks)
                 fbo.use()
                 self._bits.bind_to_storage_buffer(1)
+                if group.limited:
+                    self._set_quality(id_prog, group, k)
                 if self.mode == "prepass":
                     fbo.clear(depth=1.0)
                     self._draw(self._depth, mvp, runs, self._passes)
                     ctx.depth_func = "=="
-                    self._draw(self._marking, mvp, runs, self._passes)
+                    self._draw(marking, mvp, runs, self._passes)
                     ctx.depth_func = "<"
                 else:
                     fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
-                    self._draw(self._id, mvp, runs, self._passes)
+                    self._draw(id_prog, mvp, runs, self._passes)
                     ids.bind_to_image(0, read=True, write=False)
                     x0, y0, x1, y1 = (int(c) for c in rects[k])
                     self._mark["origin"].value = (x0, y0)
@@ -339,9 +474,10 @@ class RasterEngine:
         self.ctx.enable(moderngl.DEPTH_TEST)
         for group in views:
             cam = group.camera
-            _, fbo = self._target(cam.resolution)
-            proj = perspective(cam.tan_half_fov, cam.near, cam.far)
+            _, fbo = self._target(cam.size)
+            proj = perspective(cam.tan_half_fov, cam.near, cam.far, cam.tan_half_v)
             in_view, rects = self._cull(group)
+            id_prog = self._quality_program("id") if group.limited else self._id
             for k in range(len(group)):
                 chunks = np.flatnonzero(in_view[k])
                 self.frames_rendered += 1
@@ -351,13 +487,60 @@ class RasterEngine:
                 mvp = (proj @ look_at(group.eyes[k], group.forward[k], group.up[k])).T.astype("f4").tobytes()
                 fbo.use()
                 fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
-                self._draw(self._id, mvp, self._runs(chunks), self._passes)
+                if group.limited:
+                    self._set_quality(id_prog, group, k)
+                self._draw(id_prog, mvp, self._runs(chunks), self._passes)
                 raw = fbo.read(viewport=(x0, y0, x1 - x0, y1 - y0), components=1, dtype=self._id_dtype)
                 image = np.frombuffer(raw, dtype=self._id_dtype)  # native order, as GL writes
                 # Only where the ID changes along the rows (as the compute scan): 4x fewer stores.
                 seen[image[np.flatnonzero(image[1:] != image[:-1]) + 1]] = True
                 seen[image[0]] = True
         return np.unique(self.face_of_piece[seen[1:]]).astype(np.uint32)
+
+    def best_gsd(self, views: list[CameraViews]) -> np.ndarray:
+        """(F,) float64: per triangle the smallest GSD (mm) of a counting pixel, inf where none (the
+        compute modes: a depth pass, then the counting fragments' atomicMin per piece)."""
+        if self.mode == "readback":
+            raise MocppError("best_gsd needs OpenGL 4.3 (the raster readback mode has no shader storage)")
+        with self.ctx:
+            return self._best_gsd(views)
+
+    def _best_gsd(self, views: list[CameraViews]) -> np.ndarray:
+        import moderngl
+
+        ctx = self.ctx
+        mark = self._quality_program("mark")
+        best = ctx.buffer(np.full(self.n_pieces + 1, 0x7F800000, dtype="<u4").tobytes())  # +inf bits
+        passes = FRONT_ONLY if self.cull_back else BOTH_SIDES
+        self._bits.clear()
+        ctx.enable(moderngl.DEPTH_TEST)
+        for group in views:
+            cam = group.camera
+            _, fbo = self._depth_target(cam.size)
+            proj = perspective(cam.tan_half_fov, cam.near, cam.far, cam.tan_half_v)
+            in_view, _ = self._cull(group)
+            for k in range(len(group)):
+                chunks = np.flatnonzero(in_view[k])
+                self.frames_rendered += 1
+                if len(chunks) == 0:
+                    continue
+                mvp = (proj @ look_at(group.eyes[k], group.forward[k], group.up[k])).T.astype("f4").tobytes()
+                runs = self._runs(chunks)
+                fbo.use()
+                self._bits.bind_to_storage_buffer(1)
+                best.bind_to_storage_buffer(2)
+                self._set_quality(mark, group, k, want_gsd=True)
+                fbo.clear(depth=1.0)
+                self._draw(self._depth, mvp, runs, passes)
+                ctx.depth_func = "=="
+                self._draw(mark, mvp, runs, passes)
+                ctx.depth_func = "<"
+        ctx.memory_barrier()
+        per_piece = np.frombuffer(best.read(), dtype="<u4").view(np.float32)[: self.n_pieces]
+        best.release()
+        out = np.full(self.n_faces, np.inf)
+        np.minimum.at(out, self.face_of_piece, per_piece.astype(np.float64))
+        return out
 
     def _draw(self, program, mvp: bytes, runs, sides) -> None:
         """Draw the chunk runs once per (culled side, polygon offset); side None culls nothing."""

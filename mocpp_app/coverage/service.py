@@ -272,11 +272,26 @@ class VisibilityService:
 
     def compute(self, edges: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
         """Visible set of each edge: the union over its snapshots of both cameras."""
-        s = self.settings
-        groups = [edge_views(a, b, s.cameras(), self.centre, s.snapshot_spacing) for a, b in edges]
-        out = self.visible_sets(groups)
+        out = self.visible_sets(self.edge_groups(edges))
         self.edges_computed += len(edges)
         return out
+
+    def edge_groups(self, edges: list[tuple[np.ndarray, np.ndarray]]) -> list[ViewGroup]:
+        """Every edge's views: all cameras at all snapshots, with the model's quality limits."""
+        s = self.settings
+        return [edge_views(a, b, s.cameras(), self.centre, s.snapshot_spacing, s.limits) for a, b in edges]
+
+    def best_gsd(self, edges: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, str]:
+        """(F,) smallest GSD (mm) of a counting pixel per triangle over the edges (inf: not covered),
+        and the engine that measured it: this process's engine when it can (raster in the compute
+        modes, embree), else an embree engine (the raster readback mode cannot)."""
+        views = [v for g in self.edge_groups(edges) for v in g]
+        engine = self.engine
+        if not hasattr(engine, "best_gsd") or getattr(engine, "mode", "") == "readback":
+            from mocpp_app.coverage.embree_engine import EmbreeEngine
+
+            engine = EmbreeEngine(*self._mesh)
+        return engine.best_gsd(views), engine.name
 
     def visible_sets(self, groups: list[ViewGroup]) -> list[np.ndarray]:
         """Visible set of each group of views, spread over the worker processes."""
