@@ -73,21 +73,18 @@ def _file_mode() -> int:
 FILE_MODE = _file_mode()  # read once, at import: os.umask is process-wide, not thread-safe
 
 
-def write_json_atomic(path: str | Path, data: Any) -> None:
-    """Write JSON to a temporary file beside `path`, fsync, then rename over it.
-
-    Non-finite numbers are refused (MocppError) before anything is written; an OSError (full disk,
-    removed folder, permissions) also becomes a one-line MocppError and leaves `path` as it was.
-    """
+def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+    """Write to a temporary file beside `path`, fsync, then rename over it, so a reader never sees
+    half a file; the file gets the user's normal permissions (FILE_MODE). An OSError (full disk,
+    removed folder, permissions) becomes a one-line MocppError and leaves `path` as it was."""
     path = Path(path)
-    text = dumps_finite(data, path)
     tmp: str | None = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         os.fchmod(fd, FILE_MODE)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -98,6 +95,17 @@ def write_json_atomic(path: str | Path, data: Any) -> None:
         if tmp is not None:
             with contextlib.suppress(OSError):
                 Path(tmp).unlink()
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """write_bytes_atomic of UTF-8 text (reports, markdown)."""
+    write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def write_json_atomic(path: str | Path, data: Any) -> None:
+    """Write JSON atomically (write_bytes_atomic). Non-finite numbers are refused (MocppError)
+    before anything is written."""
+    write_bytes_atomic(path, dumps_finite(data, path).encode("utf-8"))
 
 
 def write_json_with_fallback(path: str | Path, data: Any, also: list[Path] | None = None) -> tuple[Path, str]:

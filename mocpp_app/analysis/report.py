@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import html
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +23,7 @@ from mocpp_app.analysis.experiment import load_runs
 from mocpp_app.analysis.hypervolume import NEAR_COMPLETE_SCORE, hypervolume, near_complete_energy
 from mocpp_app.analysis.stats import median_ci, pairwise_tests
 from mocpp_app.errors import MocppError
-from mocpp_app.runs import now_iso, write_json_atomic
+from mocpp_app.runs import now_iso, write_json_atomic, write_text_atomic
 
 SUMMARY_FORMAT = "mocpp-summary/1"
 CURVE_POINTS = 200
@@ -585,25 +584,6 @@ def render_html(summary: dict[str, Any], figs: list[tuple[str, str, Any]]) -> st
         parts.append(fig.to_html(full_html=False, include_plotlyjs=(k == 0), div_id=f"fig-{fid}"))
     parts.append("</body></html>")
     return "\n".join(parts)
-
-
-def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write text beside `path` and rename over it, so a reader never sees half a report."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # readable like any file the user writes, unlike mkstemp's 0600
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _write_pngs(out: Path, figs) -> list[Path]:

@@ -17,11 +17,10 @@ import platform
 import re
 import subprocess
 import sys
-import tempfile
 from datetime import UTC, datetime
 from pathlib import Path
 
-from mocpp_app.runs import FILE_MODE
+from mocpp_app.runs import write_text_atomic
 
 PROJECT = Path(__file__).resolve().parents[2]
 BENCHMARKS_MD = PROJECT / "docs" / "benchmarks.md"
@@ -102,16 +101,7 @@ def update_section(path: Path, title: str, body: str, stamp: str) -> None:
     }
     sections[title] = f"## `{title}`\n\n{stamp}\n\n```\n{body.rstrip()}\n```\n\n"
     out = head.rstrip() + "\n\n" + "".join(sections[k] for k in sorted(sections))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.fchmod(fd, FILE_MODE)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(out.rstrip() + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, out.rstrip() + "\n")
 
 
 class _Tee(io.TextIOBase):

@@ -5,17 +5,13 @@ goes to stdout when the file goes to --out, else to stderr; warnings always go t
 
 from __future__ import annotations
 
-import contextlib
-import os
 import sys
-import tempfile
-from pathlib import Path
 
 from mocpp_app.commands.common import emit_json, note
 from mocpp_app.errors import MocppError
 from mocpp_app.missions import FIRMWARES, FORMATS, MissionOptions, build_mission
 from mocpp_app.missions.georef import ALTITUDE_MODES, parse_origin
-from mocpp_app.runs import plan_file, read_run_file, show_path
+from mocpp_app.runs import plan_file, read_run_file, show_path, write_bytes_atomic
 
 ROUTE_FLAGS = {
     "origin": "--origin",
@@ -90,26 +86,6 @@ def register(sub) -> None:
     )
     p.add_argument("--quiet", action="store_true", help="no summary line (warnings are still printed)")
     p.set_defaults(func=run)
-
-
-def write_bytes_atomic(path: str | Path, data: bytes) -> None:
-    """Write to a temporary file beside `path`, fsync, rename over it; one-line MocppError on failure."""
-    path = Path(path)
-    tmp: str | None = None
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        tmp = None
-    except OSError as exc:
-        raise MocppError(f"{show_path(path)}: cannot write ({exc.strerror or exc})") from None
-    finally:
-        if tmp is not None:
-            with contextlib.suppress(OSError):
-                Path(tmp).unlink()
 
 
 def _structure_for(args, run_doc: dict):
