@@ -46,9 +46,11 @@ def register(bsub) -> None:
     p.add_argument("--memory", action="store_true", help="print peak memory per step and MB per M triangles")
     p.add_argument("--grid", action="store_true", help="print the grid build time")
     p.add_argument("--no-embree", action="store_true", help="time the main engine only (no ratio)")
-    p.add_argument("--edges", type=int, default=20, help="random collision-free grid edges (default 20)")
+    p.add_argument(
+        "--edges", type=int_at_least(1), default=20, help="random collision-free grid edges (default 20)"
+    )
     p.add_argument("--main", default="raster", choices=ENGINE_CHOICES[1:], help="engine to measure")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--quiet", action="store_true", help="no progress or notes on stderr")
     add_settings_options(p)
     p.set_defaults(func=run)

@@ -25,12 +25,23 @@ import numpy as np
 import trimesh
 
 from mocpp_app.bench._host import cpu_share_line, cpu_times
+from mocpp_app.commands.common import finite_float
 
 
 def register(bsub) -> None:
     p = bsub.add_parser("grid", help="mocpp grid: seconds and peak RSS on a millimetre cube and the manifold")
-    p.add_argument("--timeout", type=float, default=300.0, help="seconds allowed per case (default 300)")
-    p.add_argument("--memory-gb", type=float, default=4.0, help="address-space cap per case, GB (default 4)")
+    p.add_argument(
+        "--timeout",
+        type=finite_float(0.0, low_open=True),
+        default=300.0,
+        help="seconds allowed per case (default 300)",
+    )
+    p.add_argument(
+        "--memory-gb",
+        type=finite_float(0.0, low_open=True),
+        default=4.0,
+        help="address-space cap per case, GB (default 4)",
+    )
     p.add_argument(
         "--code",
         default=None,

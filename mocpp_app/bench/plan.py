@@ -14,7 +14,12 @@ import time
 
 import numpy as np
 
-from mocpp_app.commands.common import add_settings_options, add_structure_option, problem_from_args
+from mocpp_app.commands.common import (
+    add_settings_options,
+    add_structure_option,
+    int_at_least,
+    problem_from_args,
+)
 from mocpp_app.planners.operators import MUTATIONS
 
 
@@ -22,9 +27,13 @@ def register(bsub) -> None:
     p = bsub.add_parser("plan", help="full seeded NSGA-II at paper parameters: time, evaluations, edges, HV")
     add_structure_option(p)
     p.add_argument("--planner", default="nsga2", choices=("nsga2", "moead"), help="evolutionary planner")
-    p.add_argument("--generations", type=int, default=400, help="generations (nsga2; default 400)")
-    p.add_argument("--evaluations", type=int, default=3000, help="real evaluations (moead; default 3000)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--generations", type=int_at_least(1), default=400, help="generations (nsga2; default 400)"
+    )
+    p.add_argument(
+        "--evaluations", type=int_at_least(1), default=3000, help="real evaluations (moead; default 3000)"
+    )
+    p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--no-seeded", dest="seeded", action="store_false", help="unseeded run")
     p.add_argument("--mutation", choices=MUTATIONS, help="mutation moves (default: the planner's)")
     p.add_argument(

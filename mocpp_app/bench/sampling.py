@@ -14,19 +14,37 @@ import time
 
 import numpy as np
 
-from mocpp_app.commands.common import add_settings_options, add_structure_option, problem_from_args
+from mocpp_app.commands.common import (
+    add_settings_options,
+    add_structure_option,
+    finite_float,
+    int_at_least,
+    problem_from_args,
+)
 
 
 def register(bsub) -> None:
     p = bsub.add_parser("sampling", help="sampling planner sweep over f: time, sizes, coverage per f, HV")
     add_structure_option(p)
-    p.add_argument("--starts", type=int, default=1, help="random starts (default 1)")
+    p.add_argument("--starts", type=int_at_least(1), default=1, help="random starts (default 1)")
     p.add_argument("--f", default=None, help="targets, comma separated (default: 11 in [0.1, f_max])")
-    p.add_argument("--f-max", type=float, default=None, help="largest target (default: reachable coverage)")
-    p.add_argument("--k", type=int, default=None, help="roadmap neighbours per sample")
-    p.add_argument("--ip-time-limit", type=float, default=None, help="seconds per integer program")
-    p.add_argument("--parallel", type=int, default=None, help="processes running starts (0: per core)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--f-max",
+        type=finite_float(0.0, 1.0, low_open=True),
+        default=None,
+        help="largest target (default: reachable coverage)",
+    )
+    p.add_argument("--k", type=int_at_least(1), default=None, help="roadmap neighbours per sample")
+    p.add_argument(
+        "--ip-time-limit",
+        type=finite_float(0.0, low_open=True),
+        default=None,
+        help="seconds per integer program",
+    )
+    p.add_argument(
+        "--parallel", type=int_at_least(0), default=None, help="processes running starts (0: per core)"
+    )
+    p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--out", help="also write the run file here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_settings_options(p)
