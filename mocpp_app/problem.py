@@ -3,12 +3,17 @@ Problem): the structure, settings, candidate grid, coverage engine, energy and c
 
 Plans are waypoint sequences, given as grid IDs or as (N, 3) positions. Both objectives are minimised:
 coverage_score = 1 - covered_area / total_area, and energy (with collision penalties).
+
+With quality limits (settings max_incidence_deg, max_gsd_mm) a triangle is covered only where a
+counting pixel sees it (coverage/views.py): the engines apply them, the edge memo and the score are
+unchanged. `gsd_stats` gives a plan's per-triangle best GSD and its area-weighted percentiles.
 """
 
 from __future__ import annotations
 
+import math
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
@@ -73,10 +78,13 @@ class InspectionProblem:
         workers: int = 1,
         cache_bytes: int = 2 * 1024**3,
         proxy: Structure | None = None,
+        on_note: Callable[[str], None] | None = None,
     ) -> None:
         """`proxy` (geometry/proxy.py): a decimated copy of `structure` that the cameras see instead
         of it (coverage scores are then the proxy's); grid, distances and collisions stay on
-        `structure`, and `full()` scores plans on it."""
+        `structure`, and `full()` scores plans on it. `on_note` gets one-line notes for the operator
+        (e.g. a grid that cannot meet the GSD limit)."""
+        self.on_note = on_note
         self.structure = structure
         self.settings = settings or ModelSettings()
         self.cache = EdgeCache(cache_bytes)
@@ -96,7 +104,39 @@ class InspectionProblem:
 
     @cached_property
     def grid(self) -> CandidateGrid:
-        return build_grid(self.structure, self.settings, self.distance)
+        grid = build_grid(self.structure, self.settings, self.distance)
+        message = self._gsd_grid_note(grid)
+        if message and self.on_note is not None:
+            self.on_note(message)
+        return grid
+
+    def _gsd_grid_note(self, grid: CandidateGrid) -> str | None:
+        """Why the grid cannot meet the GSD limit, and what would, or None: a waypoint images the
+        surface at the limit head-on only within `reach` = limit / pixel angle (the best camera)."""
+        s = self.settings
+        reach = s.gsd_reach()
+        if not math.isfinite(reach):
+            return None
+        limit = f"--max-gsd-mm {s.max_gsd_mm:g} is met head-on only within {reach:.3g} m of the surface"
+        if s.buffer >= reach or s.safety_buffer >= reach:
+            return (
+                f"warning: {limit}, but no candidate waypoint is closer than --buffer {s.buffer:g} m"
+                f" and edges closer than --safety-buffer {s.safety_buffer:g} m collide: no plan can"
+                f" cover anything; use a --buffer (and --safety-buffer) below {reach:.3g} m, a finer"
+                " camera (--resolution, --fov-deg, --cameras) or a coarser limit"
+            )
+        if grid.count == 0:
+            return None
+        closest = float(np.min(self.distance.nearest(grid.points, 2.0 * reach + grid.spacing)))
+        if closest > reach:
+            band = max(reach - s.buffer, 1e-3)
+            scaling = s.volume_scaling * (grid.spacing / band) ** 3
+            return (
+                f"warning: {limit}, but the closest candidate waypoint is {closest:.3g} m away (grid"
+                f" spacing {grid.spacing:.3g} m, --buffer {s.buffer:g} m): try --volume-scaling"
+                f" {scaling:.3g} or more (spacing under {band:.3g} m) or a smaller --buffer"
+            )
+        return None
 
     @cached_property
     def _ray_scene(self):
@@ -259,6 +299,42 @@ class InspectionProblem:
             total_area=total,
             edge_collides=collides,
         )
+
+    # -- inspection quality ----------------------------------------------------------------------
+    def best_gsd(self, plan: Plan) -> tuple[np.ndarray, str]:
+        """(F,) per triangle the smallest GSD (mm) of a counting pixel over the plan's non-colliding
+        edges (inf: not covered), and the engine that measured it (see VisibilityService.best_gsd)."""
+        points = self.positions(plan)[0]
+        if len(points) < 2:
+            return np.full(len(self.face_areas), np.inf), self.visibility.engine_name
+        with self._lock:
+            records = self.edge_records(points[:-1], points[1:])
+        edges = [(p, q) for p, q, r in zip(points[:-1], points[1:], records) if not r.collides]
+        if not edges:
+            return np.full(len(self.face_areas), np.inf), self.visibility.engine_name
+        return self.visibility.best_gsd(edges)
+
+    def gsd_stats(self, plan: Plan) -> dict[str, Any]:
+        """Area-weighted median and 95th percentile of the best GSD (mm) over the covered area, the
+        coverage the GSD map gives, and the engine that measured it."""
+        gsd, engine = self.best_gsd(plan)
+        areas = self.face_areas
+        seen = np.isfinite(gsd)
+        out: dict[str, Any] = {"gsd_engine": engine}
+        out["gsd_covered_area"] = round(float(areas[seen].sum()), 6)
+        if not seen.any():
+            out["gsd_median_mm"] = out["gsd_p95_mm"] = None
+            return out
+        order = np.argsort(gsd[seen], kind="stable")
+        g, w = gsd[seen][order], areas[seen][order]
+        cum = np.cumsum(w) / w.sum()
+
+        def q(p: float) -> float:
+            return round(float(g[min(int(np.searchsorted(cum, p)), len(g) - 1)]), 4)
+
+        out["gsd_median_mm"] = q(0.5)
+        out["gsd_p95_mm"] = q(0.95)
+        return out
 
     def close(self) -> None:
         self.visibility.close()

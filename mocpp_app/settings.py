@@ -154,6 +154,22 @@ class CameraSpec:
         return dataclasses.replace(self, resolution=int(width), resolution_y=height)
 
 
+class Cameras(tuple):
+    """A model's cameras (a tuple of CameraSpec) carrying the model's quality limits (max incidence
+    deg, max GSD mm; 0: no limit): views made from them (coverage.views.edge_views) apply the limits
+    wherever they are made, so no caller can forget them."""
+
+    limits: tuple[float, float] = (0.0, 0.0)
+
+    def __new__(cls, cameras=(), limits: tuple[float, float] = (0.0, 0.0)) -> Cameras:
+        out = super().__new__(cls, cameras)
+        out.limits = (float(limits[0]), float(limits[1]))
+        return out
+
+    def __reduce__(self):
+        return (Cameras, (tuple(self), self.limits))
+
+
 def load_cameras(path: str | Path) -> tuple[CameraSpec, ...]:
     """A camera rig file: JSON (a list of cameras, or {"cameras": [...]}) or TOML ([[cameras]])."""
     import json
@@ -266,9 +282,10 @@ class ModelSettings:
         common = dict(fov_deg=self.fov_deg, resolution=self.resolution, near=self.near, far=self.far)
         return (CameraSpec("horizontal", 0.0, **common), CameraSpec("down", -90.0, **common))
 
-    def cameras(self) -> tuple[CameraSpec, ...]:
-        """The rig given with `with_rig` (--cameras FILE), else the two reference cameras."""
-        return self.default_cameras() if self._rig is None else self._rig
+    def cameras(self) -> Cameras:
+        """The rig given with `with_rig` (--cameras FILE), else the two reference cameras, with the
+        model's quality limits."""
+        return Cameras(self.default_cameras() if self._rig is None else self._rig, self.limits)
 
     @property
     def rig(self) -> tuple[CameraSpec, ...] | None:

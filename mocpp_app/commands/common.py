@@ -59,6 +59,16 @@ def add_settings_options(parser: argparse.ArgumentParser) -> None:
             kind = int if f.type in ("int", int) else float
             group.add_argument(flag, dest=f"set_{f.name}", type=kind, metavar="X", help=help_)
     group.add_argument(
+        "--cameras",
+        dest="cameras_file",
+        metavar="FILE",
+        default=None,
+        help="the robot's own camera rig: a JSON list (or TOML [[cameras]]) of cameras with name,"
+        " pitch_deg, yaw_offset_deg, fov_h_deg, fov_v_deg, resolution_x, resolution_y, near, far"
+        " (default: the reference model's horizontal and down cameras; a run or plan file's recorded"
+        " rig is reused)",
+    )
+    group.add_argument(
         "--engine",
         default="auto",
         choices=ENGINE_CHOICES,
@@ -87,6 +97,8 @@ def add_settings_options(parser: argparse.ArgumentParser) -> None:
 def settings_from_args(args: argparse.Namespace, base: dict[str, Any] | None = None) -> ModelSettings:
     """The options given on the command line, over `base` (e.g. a plan file's recorded settings),
     over the defaults. Unknown or missing keys in `base` are ignored (older or newer files)."""
+    from mocpp_app.settings import load_cameras, recorded_rig
+
     names = {f.name for f in dataclasses.fields(ModelSettings)}
     start = {k: v for k, v in (base or {}).items() if k in names}
     given = {
@@ -94,14 +106,20 @@ def settings_from_args(args: argparse.Namespace, base: dict[str, Any] | None = N
         for f in dataclasses.fields(ModelSettings)
         if getattr(args, f"set_{f.name}", None) is not None
     }
-    return ModelSettings(**{**start, **given})
+    settings = ModelSettings(**{**start, **given})
+    if getattr(args, "cameras_file", None):
+        return settings.with_rig(load_cameras(args.cameras_file))
+    if base:  # a rig the file records (cameras other than those its own numbers make) is kept
+        return settings.with_rig(recorded_rig(base, ModelSettings(**start)))
+    return settings
 
 
 def given_settings(args: argparse.Namespace) -> list[str]:
-    """The model-setting options given on the command line (their field names)."""
-    return [
+    """The model-setting options given on the command line (their field names; "cameras" for --cameras)."""
+    names = [
         f.name for f in dataclasses.fields(ModelSettings) if getattr(args, f"set_{f.name}", None) is not None
     ]
+    return names + (["cameras"] if getattr(args, "cameras_file", None) else [])
 
 
 def problem_from_args(
@@ -136,7 +154,9 @@ def problem_from_args(
         )
         if message:
             note(args, message)
-    return InspectionProblem(structure, settings, engine=args.engine, workers=n, proxy=proxy)
+    return InspectionProblem(
+        structure, settings, engine=args.engine, workers=n, proxy=proxy, on_note=lambda m: note(args, m)
+    )
 
 
 def add_planner_params(parser: argparse.ArgumentParser, planners: dict[str, type]) -> None:

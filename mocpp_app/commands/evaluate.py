@@ -4,6 +4,11 @@ A plan file records its structure (name and sha256) and settings: without --stru
 structure is used; a --structure whose mesh differs from the recorded sha256 is refused (unless
 --other-structure); the recorded settings are used except where an option is given. The output is
 always finite JSON, or the command refuses.
+
+Beside the scores it prints the quality limits in force (0: none), `coverage_at_limits` (1 -
+coverage_score: the scores are always at the limits), with limits also `coverage_score_without_limits`,
+and the area-weighted median and 95th percentile of the best GSD (mm per pixel) of the covered area
+(`gsd_engine` measured it: raster in the compute modes, else embree).
 """
 
 from __future__ import annotations
@@ -97,6 +102,7 @@ def run(args) -> int:
             notes.append(f"warning: {source} was planned on {what}; scored on {args.structure}")
         with np.errstate(all="ignore"):
             scores = problem.evaluate(points).to_dict()
+            scores.update(quality_scores(problem, points, scores))
     bad = [k for k, v in scores.items() if isinstance(v, float) and not math.isfinite(v)]
     if bad:
         names = ", ".join(bad)
@@ -105,3 +111,23 @@ def run(args) -> int:
     for line in notes:
         note(args, line)
     return 0
+
+
+def quality_scores(problem, points, scores: dict) -> dict:
+    """The limits, the coverage at them (and without them, when set), and the best-GSD statistics."""
+    from mocpp_app.problem import InspectionProblem
+
+    s = problem.settings
+    out = {
+        "max_incidence_deg": s.max_incidence_deg,
+        "max_gsd_mm": s.max_gsd_mm,
+        "coverage_at_limits": round(1.0 - scores["coverage_score"], 6),
+    }
+    if s.has_limits:
+        free = s.replace(max_incidence_deg=0.0, max_gsd_mm=0.0)
+        engine = problem.visibility.engine_name
+        with InspectionProblem(problem.structure, free, engine=engine, workers=1) as other:
+            other.__dict__["distance"] = problem.distance  # shared, not rebuilt
+            out["coverage_score_without_limits"] = round(other.evaluate(points).coverage_score, 6)
+    out.update(problem.gsd_stats(points))
+    return out

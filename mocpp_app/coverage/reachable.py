@@ -6,7 +6,8 @@ few waypoints that see it (the sampling planner's AddMissingView aims there).
 The orientation rule makes the horizontal camera look perpendicular to an edge, on the side facing
 the structure's centre, so at a waypoint it can only face the half-circle of headings towards the
 centre: `headings` are spread evenly over that half-circle. The down camera's square image only
-rotates with heading, so its headings are taken modulo 90 degrees.
+rotates with heading, so its headings are taken modulo 90 degrees (a non-square one: modulo 180).
+A rig's cameras keep their yaw offsets; the model's quality limits apply (coverage/views.py).
 
 Every view is rendered at the model's resolution, one view group per waypoint (so each triangle
 keeps the waypoints that see it). A frame's cost here is mostly fixed (binding, culling, the bitset
@@ -56,9 +57,7 @@ def waypoint_views(
     problem, points: np.ndarray, headings: int = 8, resolution: int | None = None
 ) -> list[CameraViews]:
     """Camera poses at `points` for every heading: horizontal camera per heading, down camera per
-    distinct heading modulo 90 degrees (optionally at another image `resolution`)."""
-    from dataclasses import replace
-
+    distinct heading modulo 90 degrees (optionally at another image width `resolution`)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     to_c = problem.structure.centre[None, :] - points
     to_c[:, 2] = 0.0
@@ -66,17 +65,19 @@ def waypoint_views(
     to_c = np.where(norm > 1e-12, to_c / np.maximum(norm, 1e-12), np.array([1.0, 0.0, 0.0]))
     base = np.arctan2(to_c[:, 1], to_c[:, 0])
     offsets = heading_offsets(headings)
-    down_offsets = np.unique(np.round(np.mod(np.degrees(offsets), 90.0), 6))
+    cameras = problem.settings.cameras()
     out = []
-    for cam in problem.settings.cameras():
-        if resolution is not None:
-            cam = replace(cam, resolution=int(resolution))
-        offs = offsets if cam.pitch_deg > -89.999 else np.radians(down_offsets)
-        ang = (base[:, None] + offs[None, :]).ravel()
+    for cam in cameras:
+        if resolution is not None and int(resolution) != cam.resolution:
+            cam = cam.scaled(int(resolution))
+        period = 90.0 if cam.square else 180.0  # a straight-down image repeats with heading
+        down = np.radians(np.unique(np.round(np.mod(np.degrees(offsets), period), 6)))
+        offs = offsets if cam.pitch_deg > -89.999 else down
+        ang = (base[:, None] + offs[None, :]).ravel() + np.radians(cam.yaw_offset_deg)
         look = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=1)
         forward, up = camera_axes(look, cam.pitch_deg)
         eyes = np.repeat(points, len(offs), axis=0)
-        out.append(CameraViews(cam, eyes, forward, up))
+        out.append(CameraViews(cam, eyes, forward, up, cameras.limits))
     return out
 
 
@@ -110,6 +111,8 @@ def cache_path(problem, headings: int = 8, resolution: int | None = None) -> Pat
     """The disk cache file of this problem's reachable set (None when caching is off)."""
     folder = cache_dir()
     res = problem.settings.resolution if resolution is None else int(resolution)
+    if resolution is None and problem.settings.rig is not None:
+        res = 0  # the rig's own resolutions (in the settings' cameras)
     return None if folder is None else folder / f"reachable-{_key(problem, headings, res)}.npz"
 
 
@@ -117,6 +120,8 @@ def reachable(problem, headings: int = 8, use_disk: bool = True, resolution: int
     """The reachable set of `problem`: every grid waypoint's views rendered at the model's resolution
     (or `resolution`, a quicker, coarser estimate), memoised on the problem, cached on disk."""
     res = problem.settings.resolution if resolution is None else int(resolution)
+    if resolution is None and problem.settings.rig is not None:
+        res = 0  # 0: each of the rig's cameras at its own resolution
     memo = _memo.setdefault(problem, {})
     if (headings, res) in memo:
         return memo[(headings, res)]
@@ -209,7 +214,7 @@ def _compute(problem, headings: int, resolution: int) -> Reachable:
     n_faces = problem.structure.triangles
     service = problem.visibility
     frames0 = service.frames_rendered
-    views = waypoint_views(problem, points, headings, resolution=resolution)
+    views = waypoint_views(problem, points, headings, resolution=resolution or None)
     rows = service.visible_sets(_per_point_groups(views, len(points)))
     seen = np.zeros(n_faces, dtype=bool)
     for r in rows:

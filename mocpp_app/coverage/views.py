@@ -77,10 +77,12 @@ def edge_views(
     cameras: tuple[CameraSpec, ...],
     centre: np.ndarray,
     spacing: float,
-    limits: tuple[float, float] = (0.0, 0.0),
+    limits: tuple[float, float] | None = None,
 ) -> list[CameraViews]:
-    """Every camera's poses at every snapshot along the edge a-b (the same for b-a); `limits` is the
-    model's (max incidence deg, max GSD mm)."""
+    """Every camera's poses at every snapshot along the edge a-b (the same for b-a); `limits` (max
+    incidence deg, max GSD mm) default to those the cameras carry (settings.Cameras), else none."""
+    if limits is None:
+        limits = getattr(cameras, "limits", (0.0, 0.0))
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     lo, hi = (a, b) if tuple(a) <= tuple(b) else (b, a)  # canonical order: identical views both ways
