@@ -190,3 +190,31 @@ def test_click_bridge_payloads_are_parsed():
         assert keys == [-1]
     finally:
         server.stop()
+
+
+def test_the_same_file_read_in_other_units_is_another_structure(tmp_path):
+    """Runs on a file read in millimetres are not compared with runs on it read in centimetres."""
+    import trimesh
+
+    from mocpp_app.geometry.structure import structure_from_bytes
+
+    box = trimesh.creation.box((4000, 4000, 4000))
+    box.apply_translation((0, 0, 2000))
+    data = box.export(file_type="stl")
+    st = WorkbenchState(SessionStore(tmp_path / "sessions"), ModelSettings(resolution=32))
+    try:
+        keys = {}
+        for units in ("mm", "cm"):
+            st.build_grid(st.set_structure(structure_from_bytes(data, "box.stl", units=units)))
+            entry = st.start_run("circling", {}, 0)
+            wait(lambda e=entry: not e.active, timeout=120)
+            keys[units] = entry.key
+            assert [e.key for e in st.comparable()] == [entry.key]  # only the run on this reading
+        reopened = WorkbenchState(SessionStore(tmp_path / "sessions"), ModelSettings(resolution=32))
+        try:
+            a, b = (reopened.reopen(keys[u]) for u in ("mm", "cm"))
+            assert a.structure_sha == b.structure_sha and a.structure_key != b.structure_key
+        finally:
+            reopened.close()
+    finally:
+        st.close()

@@ -10,30 +10,14 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import os
 import re
-import tempfile
 from pathlib import Path
 
 from mocpp_app.errors import MocppError
 from mocpp_app.geometry.structure import MAX_UPLOAD_BYTES, MESH_SUFFIXES, Structure, structure_from_bytes
-from mocpp_app.runs import read_json, write_json_atomic
+from mocpp_app.runs import read_json, write_bytes_atomic, write_json_atomic
 
 SHA = re.compile(r"^[0-9a-f]{64}$")
-
-
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 class MeshStore:
@@ -54,10 +38,10 @@ class MeshStore:
         path = self.root / f"{sha}{suffix}"
         try:
             if not path.is_file() or path.stat().st_size != len(data):
-                _write_bytes_atomic(path, data)
+                write_bytes_atomic(path, data)
             write_json_atomic(self.root / f"{sha}.json", {"name": name, "filename": filename})
-        except OSError as exc:
-            raise MocppError(f"cannot keep the uploaded mesh in {self.root} ({exc.strerror})") from None
+        except (OSError, MocppError) as exc:
+            raise MocppError(f"cannot keep the uploaded mesh in {self.root} ({exc})") from None
         return sha
 
     def _file(self, sha: str) -> Path | None:

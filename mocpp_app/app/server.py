@@ -46,17 +46,16 @@ from mocpp_app.app.state import START_GUARD_S, RunEntry, Selection, WorkbenchSta
 from mocpp_app.errors import MocppError
 from mocpp_app.geometry.structure import (
     MAX_UPLOAD_BYTES,
+    UNITS,
+    UP_AXES,
     Structure,
     bundled_names,
     load_structure,
+    recorded_reading,
     structure_from_bytes,
+    unit_hint,
 )
 from mocpp_app.runs import SessionStore
-
-try:  # units and up axis of uploads (geometry may not offer them yet)
-    from mocpp_app.geometry.structure import UNITS, UP_AXES, unit_hint
-except ImportError:  # pragma: no cover - older geometry
-    UNITS, UP_AXES, unit_hint = {}, {}, None
 from mocpp_app.settings import ModelSettings
 
 UPLOAD_MIME = ".stl,.obj,.ply,.off,.glb,.gltf"
@@ -187,16 +186,14 @@ class Workbench:
                 "kept with the sessions so runs on it can be reopened",
             )
             self.upload.on_upload(self._on_upload)
-            self.units_dd = self.up_dd = None
-            if unit_hint is not None:
-                self.units_dd = gui.add_dropdown(
-                    "upload units", list(UNITS), initial_value="m", hint="the file's length unit"
-                )
-                self.up_dd = gui.add_dropdown(
-                    "upload up axis", list(UP_AXES), initial_value="z", hint="the file's up direction"
-                )
-                self.units_dd.on_update(self._on_read_options)
-                self.up_dd.on_update(self._on_read_options)
+            self.units_dd = gui.add_dropdown(
+                "upload units", list(UNITS), initial_value="m", hint="the file's length unit"
+            )
+            self.up_dd = gui.add_dropdown(
+                "upload up axis", list(UP_AXES), initial_value="z", hint="the file's up direction"
+            )
+            self.units_dd.on_update(self._on_read_options)
+            self.up_dd.on_update(self._on_read_options)
             self.structure_md = gui.add_markdown("loading…")
             frame = gui.add_button("Frame structure", icon=viser.Icon.FOCUS_CENTERED, hint="fill the view")
             frame.on_click(self._on_frame)
@@ -420,9 +417,7 @@ class Workbench:
         self.executor.submit(self._guarded, job)
 
     def _read_options(self) -> dict[str, str]:
-        """How uploads are read (units, up axis), when geometry offers it."""
-        if self.units_dd is None or self.up_dd is None:
-            return {}
+        """How uploads are read (units, up axis)."""
         return {"units": self.units_dd.value, "up_axis": self.up_dd.value}
 
     def _on_read_options(self, event: Any) -> None:
@@ -503,7 +498,7 @@ class Workbench:
             lines.append(f"dropped {s.dropped_degenerate} zero-area triangles")
         if getattr(s, "units", "m") != "m" or getattr(s, "up_axis", "z") != "z":
             lines.append(f"read in {s.units}, up axis {s.up_axis}")
-        hint = unit_hint(s) if unit_hint is not None else None
+        hint = unit_hint(s)
         if hint:
             lines.append(f"<span style='color:#b26a00'>{_md_escape(hint)}; or pick them below</span>")
         self.structure_md.content = "  \n".join(lines)
@@ -960,14 +955,14 @@ class Workbench:
             self.state.set_error(f"session {entry.key}: {exc}")
             return
         structure = None
-        if current is not None and current.sha256 == entry.structure_sha:
+        if current is not None and current.geometry_key == entry.structure_key:
             structure = current
         elif info.get("name") in bundled_names():
-            candidate = load_structure(info["name"])
-            if candidate.sha256 == entry.structure_sha:
+            candidate = load_structure(info["name"], **recorded_reading(info))
+            if candidate.geometry_key == entry.structure_key:
                 structure = candidate
         if structure is None and self.meshes.has(entry.structure_sha):
-            read = {k: str(info[k]) for k in ("units", "up_axis") if k in info and unit_hint is not None}
+            read = recorded_reading(info)
             structure = self.meshes.load(entry.structure_sha, **read)
             label = self._upload_label(entry.structure_sha)
             if label not in self._uploads:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from mocpp_app.errors import MocppError
-from mocpp_app.geometry.structure import Structure
+from mocpp_app.geometry.structure import Structure, geometry_key_of
 from mocpp_app.planners import get_planner, load_planners
 from mocpp_app.planners.base import Progress, Termination
 from mocpp_app.problem import InspectionProblem
@@ -70,13 +70,14 @@ class RunEntry:
     params: dict[str, Any]
     seed: int
     colour: str
-    structure_sha: str
+    structure_sha: str  # the mesh file's sha256 (how a kept upload is found)
     settings: dict[str, Any]
     status: str = "running"  # running | finished | cancelled | failed | reopened
     problem: InspectionProblem | None = None
     termination: Termination | None = None
     started: float = field(default_factory=time.time)
     started_by: int | None = None  # the browser (viser client id) that pressed Start
+    structure_key: str = ""  # the mesh as read (Structure.geometry_key; default: the file in metres, z up)
     generation: int = 0
     evaluations: int = 0
     hypervolume: float = 0.0
@@ -92,6 +93,9 @@ class RunEntry:
     thread: threading.Thread | None = None
     _uids: dict[int, str] = field(default_factory=dict)  # run-file plan id -> uid (of `run`)
     _uids_of: int = 0  # id() of the run dict _uids belongs to
+
+    def __post_init__(self) -> None:
+        self.structure_key = self.structure_key or self.structure_sha
 
     @property
     def active(self) -> bool:
@@ -225,7 +229,7 @@ class WorkbenchState:
     # -- structure, settings, grid ------------------------------------------------------------------
     def problem_for(self, structure: Structure, settings: ModelSettings) -> InspectionProblem:
         """A cached problem per (mesh, settings): reopened runs and reruns share edge caches."""
-        key = (structure.sha256, repr(sorted(settings.to_dict().items())))
+        key = (structure.geometry_key, repr(sorted(settings.to_dict().items())))
         with self.lock:
             prob = self._problems.get(key)
             if prob is None:
@@ -307,10 +311,8 @@ class WorkbenchState:
         self._notify("reachable")
         prob = None
         try:
-            try:
-                from mocpp_app.coverage.reachable import reachable_coverage
-            except ImportError:  # pragma: no cover - before the move to coverage/
-                from mocpp_app.coverage.reachable import reachable_coverage
+            from mocpp_app.coverage.reachable import reachable_coverage
+
             # Worker processes: moderngl holds the GIL, and one long batch in a server thread would
             # freeze the page (and every run's thread) until it is done.
             prob = self.sibling_problem(base, workers=max(2, self.workers))
@@ -378,6 +380,7 @@ class WorkbenchState:
                 seed=int(seed),
                 colour=self._colour_for(key),
                 structure_sha=self.structure.sha256,
+                structure_key=self.structure.geometry_key,
                 settings=self.settings.to_dict(),
                 problem=self.problem,
                 termination=Termination(),
@@ -527,6 +530,7 @@ class WorkbenchState:
                 seed=int(planner.get("seed") or 0),
                 colour=self._colour_for(session_id),
                 structure_sha=str(run["structure"].get("sha256", "")),
+                structure_key=geometry_key_of(run["structure"]),
                 settings=dict(run.get("settings") or {}),
                 status="reopened",
                 generation=int(history[-1]["generation"]) if history else 0,
@@ -546,8 +550,8 @@ class WorkbenchState:
     def comparable(self) -> list[RunEntry]:
         """Runs on the structure shown now (the chart overlays these)."""
         with self.lock:
-            sha = self.structure.sha256 if self.structure else None
-            return [e for e in self.runs.values() if e.structure_sha == sha]
+            key = self.structure.geometry_key if self.structure else None
+            return [e for e in self.runs.values() if e.structure_key == key]
 
     # -- selection -------------------------------------------------------------------------------------
     def _install(self, entry: RunEntry, uid: str, plan: dict[str, Any], live: bool) -> Selection:
@@ -690,7 +694,7 @@ class WorkbenchState:
         if entry.problem is not None:
             return entry.problem
         with self.lock:
-            if self.structure is None or entry.structure_sha != self.structure.sha256:
+            if self.structure is None or entry.structure_key != self.structure.geometry_key:
                 return None
             try:
                 settings = ModelSettings.from_dict(entry.settings)

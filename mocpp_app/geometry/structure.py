@@ -233,6 +233,15 @@ class Structure:
         }
 
 
+def geometry_key_of(info: Any) -> str:
+    """Structure.geometry_key from a run or plan file's "structure" block (sha256, units, up axis)."""
+    sha = str((info if isinstance(info, dict) else {}).get("sha256", ""))
+    reading = recorded_reading(info)
+    if reading == {"units": "m", "up_axis": "z"}:
+        return sha
+    return f"{sha}:{reading['units']}:{reading['up_axis']}"
+
+
 def recorded_reading(info: Any) -> dict[str, str]:
     """How a run or plan file says its mesh was read ({"units", "up_axis"}; metres and z up when it
     says nothing valid), so a command reloading that mesh reads it the same way."""
