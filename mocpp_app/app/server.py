@@ -109,7 +109,7 @@ class Workbench:
 
     def __init__(
         self,
-        structure: str = "sphere",
+        structure: str | Structure = "sphere",
         host: str = "127.0.0.1",
         port: int = 8080,
         sessions: str | Path = "sessions",
@@ -125,7 +125,8 @@ class Workbench:
         self.state = WorkbenchState(SessionStore(sessions), settings, engine=engine, workers=workers)
         self.meshes = MeshStore(sessions, max_upload_bytes)
         self.max_upload_bytes = int(max_upload_bytes)
-        initial = load_structure(structure)  # a bad --structure fails before the server starts
+        # A bad --structure fails before the server starts; a Structure comes read already (units).
+        initial = structure if isinstance(structure, Structure) else load_structure(structure)
         self.guard = ConnectionGuard(host, ConnectionGuard.new_token() if token == "auto" else token)
         self.server = guarded_server(host, port, self.guard, verbose=verbose)
         self.host, self.port = host, self.server.get_port()
@@ -997,7 +998,7 @@ class Workbench:
 
 
 def serve(
-    structure: str = "sphere",
+    structure: str | Structure = "sphere",
     host: str = "127.0.0.1",
     port: int = 8080,
     sessions: str | Path = "sessions",

@@ -71,6 +71,7 @@ def run(args) -> int:
     """Run the planner; SIGINT, SIGTERM or SIGHUP finish the generation, write the run file and
     exit 128 + signum (130, 143, 129); the run file is written (or kept elsewhere) in every case."""
     from mocpp_app.commands.progress import PlanProgressBar
+    from mocpp_app.coverage.about import engine_summary, warn_slow_engine_once
     from mocpp_app.planners import get_planner, load_planners
     from mocpp_app.planners.base import Termination
     from mocpp_app.planners.runner import execute
@@ -105,6 +106,8 @@ def run(args) -> int:
     with CancelOnSignal(on_signal) as interrupted, problem_from_args(args) as problem:
         with PlanProgressBar(f"{args.planner} {problem.structure.name}", args.quiet) as bar:
             say[0] = bar.write
+            bar.write(engine_summary(args.engine, problem.visibility.workers))
+            warn_slow_engine_once(args.engine)  # shown even with --quiet: it explains a slow run
             bar.write(f"grid: {problem.grid.count} candidate waypoints; computing the circling sweeps")
             termination.started = time.monotonic()
 

@@ -10,17 +10,13 @@ from __future__ import annotations
 
 import sys
 
-from mocpp_app.commands.common import add_settings_options, settings_from_args
+from mocpp_app.commands.common import add_settings_options, add_structure_option, note, settings_from_args
 
 
 def register(sub) -> None:
     p = sub.add_parser("serve", help="open the browser workbench")
-    p.add_argument(
-        "--structure",
-        default="sphere",
-        metavar="S",
-        help="bundled structure (sphere, ssiv, manifold) or a mesh file to show first (default sphere)",
-    )
+    add_structure_option(p, required=False)
+    p.set_defaults(structure="sphere")
     p.add_argument(
         "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)"
     )
@@ -47,15 +43,23 @@ def run(args) -> int:
         raise MocppError(f"--port must be between 0 and 65535, got {args.port}")
     if args.workers is not None and args.workers < 1:
         raise MocppError(f"--workers must be at least 1, got {args.workers}")
+    from mocpp_app.coverage.about import engine_summary, warn_slow_engine_once
+    from mocpp_app.geometry.structure import load_structure
+
     settings = settings_from_args(args)
     workers = args.workers or default_workers(args.engine)
+    structure = load_structure(
+        args.structure, args.units or "m", args.up_axis or "z", warn=lambda m: note(args, m)
+    )
 
     def announce(url: str) -> None:
         # The address is the one thing `serve` must say even with --quiet: without it (and its token)
         # the workbench cannot be opened.
         print(f"mocpp workbench on {url} (sessions in {args.sessions})", file=sys.stderr, flush=True)
+        note(args, engine_summary(args.engine, workers))
+        warn_slow_engine_once(args.engine)
 
     token = None if args.no_token else "auto"
     return serve(
-        args.structure, args.host, args.port, args.sessions, settings, args.engine, workers, token, announce
+        structure, args.host, args.port, args.sessions, settings, args.engine, workers, token, announce
     )
