@@ -78,3 +78,23 @@ def test_record_keeps_one_stamped_section_per_command_line(tmp_path, capsys):
     assert text.count("| engine raster: ") == 3 and text.count("| workers 1 (given)") == 3
     # The section holds exactly what the last run of that command printed.
     assert "edges: 3, frames:" in text and printed.count("edges: 2, frames:") == 3
+
+
+def test_suite_lists_and_runs_benchmarks_each_recording_its_section(tmp_path, capsys):
+    from mocpp_app.bench.suite import QUICK, commands
+
+    assert main(["bench", "suite", "--list", "--full"]) == 0
+    listed = [line for line in capsys.readouterr().out.splitlines() if line.startswith("mocpp bench ")]
+    assert listed == ["mocpp bench " + " ".join(c) for c in commands(full=True)]
+    assert len(commands()) == len(QUICK) < len(listed)
+    assert main(["bench", "suite", "--only", "nothing-like-this"]) == 2
+    md = tmp_path / "benchmarks.md"
+    quick = ["--only", "structure sphere", "--extra=--edges 1 --resolution 32", "--record", str(md)]
+    assert main(["bench", "suite", *quick, "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "ok " in out and "mocpp bench coverage --structure sphere --edges 1 --resolution 32" in out
+    titles = [line for line in md.read_text().splitlines() if line.startswith("## ")]
+    assert titles == [
+        "## `mocpp bench coverage --structure sphere --edges 1 --resolution 32`",
+        "## `mocpp bench suite --only structure sphere --extra --edges 1 --resolution 32`",
+    ]

@@ -48,6 +48,7 @@ def register(bsub) -> None:
         help="run the cases against another checkout of mocpp (its folder is put first on PYTHONPATH)",
     )
     p.add_argument("--cases", default="all", help="comma-separated case names (default all)")
+    p.add_argument("--quiet", action="store_true", help="no progress or notes on stderr")
     p.set_defaults(func=run)
 
 
