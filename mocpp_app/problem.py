@@ -131,10 +131,16 @@ class InspectionProblem:
         if closest > reach:
             band = max(reach - s.buffer, 1e-3)
             scaling = s.volume_scaling * (grid.spacing / band) ** 3
+            high = ModelSettings.__dataclass_fields__["volume_scaling"].metadata["high"]
+            denser = (
+                f"--volume-scaling {scaling:.3g} or more (spacing under {band:.3g} m), or "
+                if scaling <= high
+                else ""
+            )
             return (
                 f"warning: {limit}, but the closest candidate waypoint is {closest:.3g} m away (grid"
-                f" spacing {grid.spacing:.3g} m, --buffer {s.buffer:g} m): try --volume-scaling"
-                f" {scaling:.3g} or more (spacing under {band:.3g} m) or a smaller --buffer"
+                f" spacing {grid.spacing:.3g} m, --buffer {s.buffer:g} m): try {denser}a smaller --buffer"
+                f" (below {reach:.3g} m, with --safety-buffer under it)"
             )
         return None
 

@@ -107,31 +107,45 @@ void main() {
     }
 }
 """
-# Quality (coverage/views.py `counts`): the same rule as views.counts, per fragment. No incidence limit:
-# cos_max 0; no GSD limit: max_gsd 0. gsd_scale = 1000 x the camera's pixel angle (mm per metre).
+# Quality (coverage/views.py `counts`). On a triangle's plane, at distance d from the eye, a point at
+# distance r counts when cos(incidence) = d / r >= cos_max and r x gsd_scale / cos <= max_gsd, i.e.
+# r^2 <= d^2 / cos_max^2 and r^2 <= max_gsd x d / gsd_scale: a ball around the eye whose radius is
+# constant per triangle. The vertex shader computes it from the piece's normal (flat outputs); a
+# fragment gets r^2 from its window position and 1/w (the view depth), without smooth varyings
+# (measured on llvmpipe, sphere prepass: interpolating the world position cost 30-60 % per frame).
+# inv_cos2 = 1 / cos_max^2 (0: no incidence limit); gsd_ratio = max_gsd / gsd_scale (0: no GSD
+# limit); gsd_scale = 1000 x the pixel angle (mm per m); pix_tan = 2 tan(fov/2) / pixels per axis.
 QUALITY_VERTEX_SHADER = """
 #version 430
 in vec3 in_position;
 in vec3 in_normal;
 uniform mat4 mvp;
-out vec3 world;
-flat out vec3 normal;
-invariant gl_Position;
-void main() { world = in_position; normal = in_normal; gl_Position = mvp * vec4(in_position, 1.0); }
-"""
-QUALITY_RULE = """
 uniform vec3 eye;
-uniform float cos_max;
-uniform float max_gsd;
-uniform float gsd_scale;
-in vec3 world;
-flat in vec3 normal;
-float gsd_of(out bool ok) {
-    vec3 v = world - eye;
-    float dist = length(v);
-    float c = abs(dot(v, normal)) / dist;
-    ok = c >= cos_max && (max_gsd <= 0.0 || dist * gsd_scale <= max_gsd * c);
-    return dist * gsd_scale / c;
+uniform float inv_cos2;
+uniform float gsd_ratio;
+flat out float rho2;
+flat out float plane_d;
+invariant gl_Position;
+void main() {
+    float d = abs(dot(in_position - eye, in_normal));
+    float r2 = 3.0e38;
+    if (inv_cos2 > 0.0) r2 = d * d * inv_cos2;
+    if (gsd_ratio > 0.0) r2 = min(r2, gsd_ratio * d);
+    rho2 = r2;
+    plane_d = d;
+    gl_Position = mvp * vec4(in_position, 1.0);
+}
+"""
+# r^2 = z^2 (1 + x'^2 + y'^2) with (x', y') = the pixel's view-space slope and z = 1 / gl_FragCoord.w.
+QUALITY_RULE = """
+uniform vec2 pix_tan;
+uniform vec2 tan_half;
+flat in float rho2;
+flat in float plane_d;
+float ray_r2() {
+    vec2 s = gl_FragCoord.xy * pix_tan - tan_half;
+    float z = 1.0 / gl_FragCoord.w;
+    return z * z * (1.0 + dot(s, s));
 }
 """
 QUALITY_ID_FRAGMENT_SHADER = (
@@ -142,11 +156,7 @@ out uint face_id;
 """
     + QUALITY_RULE
     + """
-void main() {
-    bool ok;
-    gsd_of(ok);
-    face_id = ok ? uint(gl_PrimitiveID) + id_offset + 1u : 0u;
-}
+void main() { face_id = ray_r2() <= rho2 ? uint(gl_PrimitiveID) + id_offset + 1u : 0u; }
 """
 )
 QUALITY_MARK_FRAGMENT_SHADER = (
@@ -155,20 +165,20 @@ QUALITY_MARK_FRAGMENT_SHADER = (
 layout(early_fragment_tests) in;
 uniform uint id_offset;
 uniform int want_gsd;
+uniform float gsd_scale;
 layout(std430, binding = 1) buffer Seen { uint bits[]; };
 layout(std430, binding = 2) buffer Best { uint best[]; };
 """
     + QUALITY_RULE
     + """
 void main() {
-    bool ok;
-    float gsd = gsd_of(ok);
-    if (!ok) return;
+    float r2 = ray_r2();
+    if (r2 > rho2) return;
     uint j = uint(gl_PrimitiveID) + id_offset;
     uint m = 1u << (j & 31u);
     if ((bits[j >> 5] & m) == 0u) atomicOr(bits[j >> 5], m);
     if (want_gsd != 0) {
-        uint g = floatBitsToUint(min(gsd, 1e30));
+        uint g = floatBitsToUint(min(r2 * gsd_scale / plane_d, 1e30));  // r x scale / cos
         if (g < best[j]) atomicMin(best[j], g);
     }
 }
@@ -354,11 +364,16 @@ class RasterEngine:
     def _set_quality(program, views: CameraViews, k: int, want_gsd: bool = False) -> None:
         prog = program[0]
         max_inc, max_gsd = views.limits
+        scale = 1000.0 * views.camera.pixel_angle
         prog["eye"].value = tuple(float(v) for v in views.eyes[k])
-        prog["cos_max"].value = float(np.cos(np.radians(max_inc))) if max_inc > 0 else 0.0
-        prog["max_gsd"].value = float(max_gsd)
-        prog["gsd_scale"].value = 1000.0 * views.camera.pixel_angle
+        prog["inv_cos2"].value = float(np.cos(np.radians(max_inc))) ** -2 if max_inc > 0 else 0.0
+        prog["gsd_ratio"].value = float(max_gsd) / scale
+        w, h = views.camera.size
+        t = (views.camera.tan_half_fov, views.camera.tan_half_v)
+        prog["pix_tan"].value = (2.0 * t[0] / w, 2.0 * t[1] / h)
+        prog["tan_half"].value = t
         if "want_gsd" in prog:
+            prog["gsd_scale"].value = scale
             prog["want_gsd"].value = int(want_gsd)
 
     def _target(self, size: int | tuple[int, int]):
