@@ -296,7 +296,8 @@ EXIT_SCRIPT = textwrap.dedent(
         for p in svc._pool._processes.values():
             os.kill(p.pid, signal.SIGSTOP)  # hung workers
         threading.Thread(target=svc.compute, args=(edges,), daemon=True).start()
-        time.sleep(0.3)
+        print("hung", flush=True)
+        input()  # the test has seen the process tree
         print("exiting", flush=True)  # without close(): the exit hook must stop the workers
 
     if __name__ == "__main__":
@@ -308,10 +309,21 @@ EXIT_SCRIPT = textwrap.dedent(
 def test_exit_without_close_stops_even_hung_workers(tmp_path):
     script = tmp_path / "exit.py"
     script.write_text(EXIT_SCRIPT)
-    proc = popen([sys.executable, str(script)], tmp_path)
+    proc = subprocess.Popen(
+        [sys.executable, str(script)],
+        cwd=tmp_path,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     parent = psutil.Process(proc.pid)
-    wait_for_busy_workers(parent, cpu_s=0.0)
+    assert proc.stdout.readline() == "hung\n"  # the workers exist and are stopped
     tree = parent.children(recursive=True)
+    assert len(workers_of(parent)) == 2
+    proc.stdin.write("\n")
+    proc.stdin.flush()
     assert proc.stdout.readline() == "exiting\n"
     t0 = time.monotonic()
     proc.communicate(timeout=30)  # the interpreter would otherwise wait for the hung pieces forever
