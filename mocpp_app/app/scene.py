@@ -228,3 +228,24 @@ class SceneView:
             self._overlay.visible = True
         else:
             self._overlay.visible = False
+
+
+def frame_camera(client: viser.ClientHandle, structure: Structure) -> None:
+    """Look at the structure from above one corner, at the distance where its bounding sphere
+    just fits the narrower of the view's two angles (so it fills the 3D view)."""
+    centre = np.asarray(structure.centre, float)
+    radius = float(np.linalg.norm(structure.vertices - centre, axis=1).max()) or 1.0
+    cam = client.camera
+    try:
+        vfov, aspect = float(cam.fov), float(cam.aspect)
+    except Exception:  # noqa: BLE001 - a client that has not reported its camera yet
+        vfov, aspect = np.radians(50.0), 1.0
+    # The reported aspect may predate the docked panels' layout: never assume a wider view
+    # than the one left between the front panel and the controls.
+    aspect = min(aspect, 0.62)
+    half = min(vfov / 2, np.arctan(np.tan(vfov / 2) * max(aspect, 0.1)))
+    distance = 1.08 * radius / np.sin(max(half, 0.05))
+    direction = np.array([0.55, -0.65, 0.5]) / np.linalg.norm([0.55, -0.65, 0.5])
+    cam.up_direction = (0.0, 0.0, 1.0)
+    cam.position = tuple(centre + direction * distance)
+    cam.look_at = tuple(centre)
