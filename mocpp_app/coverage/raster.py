@@ -111,7 +111,7 @@ void main() {
 # distance r counts when cos(incidence) = d / r >= cos_max and r x gsd_scale / cos <= max_gsd, i.e.
 # r^2 <= d^2 / cos_max^2 and r^2 <= max_gsd x d / gsd_scale: a ball around the eye whose radius is
 # constant per triangle. The vertex shader computes it from the piece's normal (flat outputs); a
-# fragment gets r^2 from its window position and 1/w (the view depth), without smooth varyings
+# fragment gets r^2 from its window position and depth (the view depth), without smooth varyings
 # (measured on llvmpipe, sphere prepass: interpolating the world position cost 30-60 % per frame).
 # inv_cos2 = 1 / cos_max^2 (0: no incidence limit); gsd_ratio = max_gsd / gsd_scale (0: no GSD
 # limit); gsd_scale = 1000 x the pixel angle (mm per m); pix_tan = 2 tan(fov/2) / pixels per axis.
@@ -136,15 +136,17 @@ void main() {
     gl_Position = mvp * vec4(in_position, 1.0);
 }
 """
-# r^2 = z^2 (1 + x'^2 + y'^2) with (x', y') = the pixel's view-space slope and z = 1 / gl_FragCoord.w.
+# r^2 = z^2 (1 + x'^2 + y'^2) with (x', y') the pixel's view-space slope and z its view depth, from
+# the window depth the depth test uses anyway (gl_FragCoord.w would need one more interpolant).
 QUALITY_RULE = """
 uniform vec2 pix_tan;
 uniform vec2 tan_half;
+uniform vec3 depth_k;
 flat in float rho2;
 flat in float plane_d;
 float ray_r2() {
     vec2 s = gl_FragCoord.xy * pix_tan - tan_half;
-    float z = 1.0 / gl_FragCoord.w;
+    float z = depth_k.x / (depth_k.y - gl_FragCoord.z * depth_k.z);
     return z * z * (1.0 + dot(s, s));
 }
 """
@@ -372,6 +374,8 @@ class RasterEngine:
         t = (views.camera.tan_half_fov, views.camera.tan_half_v)
         prog["pix_tan"].value = (2.0 * t[0] / w, 2.0 * t[1] / h)
         prog["tan_half"].value = t
+        n, f = views.camera.near, views.camera.far
+        prog["depth_k"].value = (n * f, f, f - n)  # view depth from window depth: n f / (f - z (f - n))
         if "want_gsd" in prog:
             prog["gsd_scale"].value = scale
             prog["want_gsd"].value = int(want_gsd)
