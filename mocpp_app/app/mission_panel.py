@@ -16,6 +16,7 @@ from typing import Any
 
 import viser
 
+from mocpp_app.app.words import md_escape
 from mocpp_app.errors import MocppError
 from mocpp_app.missions import FORMATS, MissionOptions, build_mission
 from mocpp_app.missions.georef import ALTITUDE_MODES, parse_origin
@@ -231,12 +232,12 @@ class MissionPanel:
 
     def say(self, summary: dict[str, Any] | None, error: str = "") -> None:
         if error:
-            self.summary_md.content = f"<span style='color:#c62828'>⚠ {_esc(_plain(error))}</span>"
+            self.summary_md.content = f"<span style='color:#c62828'>⚠ {md_escape(_plain(error))}</span>"
             return
         assert summary is not None
-        lines = [_esc(summary.get("line") or f"{summary.get('format')} file written")]
+        lines = [md_escape(summary.get("line") or f"{summary.get('format')} file written")]
         for w in summary.get("warnings") or []:
-            lines.append(f"<span style='color:#b26a00'>⚠ {_esc(_plain(w))}</span>")
+            lines.append(f"<span style='color:#b26a00'>⚠ {md_escape(_plain(w))}</span>")
         self.summary_md.content = "  \n".join(lines)
 
     def _on_download(self, event: Any) -> None:
@@ -258,7 +259,3 @@ class MissionPanel:
                 client.send_file_download(name, data, save_immediately=True)
 
         self._submit(job)
-
-
-def _esc(text: str) -> str:
-    return str(text).replace("|", "\\|").replace("<", "&lt;")
