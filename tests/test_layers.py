@@ -135,4 +135,3 @@ def test_known_dependencies_are_seen(module):
     graph = import_graph()
     expected = {"mocpp_app.geometry.grid": "mocpp_app.geometry.raycast"}
     assert expected.get(module, "mocpp_app.planners.sweeps") in graph[module]
-
