@@ -293,3 +293,31 @@ def test_readback_agrees_with_the_prepass_mode_on_the_sphere(sphere):
         same += sphere.face_areas[np.intersect1d(x, y)].sum()
         differ += sphere.face_areas[np.setxor1d(x, y)].sum()
     assert same > 0 and differ <= 1e-3 * same
+
+
+def test_embree_drops_rays_that_slip_through_a_crack_of_a_closed_mesh():
+    """Seen on the ssiv: from this pose, one ray slips between two triangles at the base plate's edge
+    and meets the plate's underside (6.4 m², resting on the seabed) from inside. On a closed outward
+    mesh such a back-face first hit is dropped, so embree agrees with the (watertight) rasterizer."""
+    from mocpp_app.geometry.structure import load_structure
+
+    ssiv = load_structure("ssiv")
+    tri = ssiv.vertices[ssiv.faces]
+    underside = np.flatnonzero(np.all(np.abs(tri[:, :, 2]) < 1e-9, axis=1))  # the plate's bottom
+    assert ssiv.face_areas[underside].sum() == pytest.approx(12.8) and ssiv.closed_outward
+    camera = CameraSpec("horizontal", 0.0)
+    view = CameraViews(
+        camera,
+        np.array([[-4.0783, 2.08665, 1.9217]]),
+        np.array([[1.0, 0.0, 0.0]]),
+        np.array([[0.0, 0.0, 1.0]]),
+    )
+    leaky = make_engine("embree", ssiv.vertices, ssiv.faces)
+    leaky.cull_back = False
+    assert np.isin(underside, leaky.visible([view])).any()  # the crack is real: embree is not watertight
+    embree = make_engine("embree", ssiv.vertices, ssiv.faces).visible([view])
+    raster = make_engine("raster", ssiv.vertices, ssiv.faces).visible([view])
+    assert not np.isin(underside, embree).any() and not np.isin(underside, raster).any()
+    areas = ssiv.face_areas
+    differ = np.setxor1d(embree, raster)
+    assert areas[differ].sum() < 1e-3 * areas[np.union1d(embree, raster)].sum()

@@ -6,7 +6,13 @@ engine: a hit on any face of a group of duplicates counts for the group's lowest
 Quality limits (coverage/views.py `counts`) are applied per ray: the distance along the ray comes
 from the hit triangle's plane and the incidence from its geometric normal (float64, exact enough
 for the rule; embree gives only the hit ID here). A ray that hits but does not count still hides
-what is behind it. `best_gsd` gives per triangle the smallest GSD of a counting ray."""
+what is behind it. `best_gsd` gives per triangle the smallest GSD of a counting ray.
+
+Back faces on closed meshes: when every body is closed and wound outward (the raster engine then
+culls back faces), a camera outside the bodies can only meet a front face first. A back-face first
+hit is then a ray that slipped through a crack between two triangles (embree's traversal is not
+watertight: seen on the ssiv, one such pixel at the base plate's edge counted its 6.4 m² underside
+resting on the seabed), and is dropped, as the rasterizer, which is watertight, never draws it."""
 
 from __future__ import annotations
 
@@ -20,8 +26,11 @@ from mocpp_app.geometry.raycast import RayScene
 class EmbreeEngine:
     name = "embree"
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, cull_back: bool | None = None) -> None:
+        from mocpp_app.geometry.structure import closed_outward
+
         self.n_faces = len(faces)
+        self.cull_back = closed_outward(vertices, faces) if cull_back is None else bool(cull_back)
         self._scene = RayScene(vertices, faces)
         winner = duplicate_winner(vertices, faces)
         self.duplicates = 0 if winner is None else int((winner != np.arange(len(faces))).sum())
@@ -44,6 +53,12 @@ class EmbreeEngine:
                 origins, dirs = pixel_rays(one)
                 ids = self._scene.first_hit(origins, dirs, cam.near, cam.far)
                 self.frames_rendered += 1
+                if self.cull_back:
+                    hit = np.flatnonzero(ids >= 0)
+                    leaked = np.einsum("ij,ij->i", self._normal[ids[hit]], dirs[hit]) > 0.0
+                    if leaked.any():
+                        ids = ids.copy()
+                        ids[hit[leaked]] = -1
                 if not (need_gsd or group.limited):
                     yield ids, None, None
                     continue
