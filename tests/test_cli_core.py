@@ -47,7 +47,9 @@ def test_evaluate_a_hand_written_ring(tmp_path):
     assert np.isclose(data["energy"], 0.1 * 12 * chord + 11 * (1 - np.cos(np.pi / 6)), atol=1e-5)
     assert data["collisions"] == 0 and 0 < data["coverage_score"] < 1
     assert np.isclose(data["total_area"], 1246.57, atol=0.01)
-    assert set(data) == {"coverage_score", "energy", "collisions", "covered_area", "total_area"}
+    promised = {"coverage_score", "energy", "collisions", "covered_area", "total_area"}  # interfaces.md
+    assert promised <= set(data) and "gsd_median_mm" in data  # quality statistics beside them
+    assert all(isinstance(v, int | float | str | type(None)) for v in data.values())
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path):
