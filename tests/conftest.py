@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import time
 
 import numpy as np
@@ -70,3 +71,20 @@ def only_the_builtin_planners(request):
     yield
     PLANNERS.clear()
     PLANNERS.update(saved)
+
+
+def free_port() -> int:
+    """A TCP port nothing listens on now (for a test's own server)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_workbench(sessions, **options):
+    """A real workbench on the sphere at 64 px on a free port, its grid built (tests stop it)."""
+    from mocpp_app.app.server import Workbench
+
+    options = {"settings": ModelSettings(resolution=64), "verbose": False, **options}
+    wb = Workbench("sphere", port=free_port(), sessions=sessions, **options)
+    wait(lambda: wb.state.problem is not None)
+    return wb

@@ -12,14 +12,13 @@ import contextlib
 import json
 import os
 import shutil
-import socket
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import wait
+from conftest import start_workbench, wait
 
 pytestmark = pytest.mark.browser
 
@@ -71,30 +70,13 @@ DATA_XY = """([cx, cy]) => {
 }"""
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     if CHROMIUM is None:
         if os.environ.get("CI"):  # CI installs chromium: the browser tests must run there, not skip
             pytest.fail("Debian chromium is not installed (apt-get install chromium)")
         pytest.skip("Debian chromium is not installed (apt-get install chromium)")
-    from mocpp_app.app.server import Workbench
-    from mocpp_app.settings import ModelSettings
-
-    wb = Workbench(
-        "sphere",
-        host="127.0.0.1",
-        port=_free_port(),
-        sessions=tmp_path_factory.mktemp("sessions"),
-        settings=ModelSettings(resolution=64),
-        verbose=False,
-    )
-    wait(lambda: wb.state.problem is not None)
+    wb = start_workbench(tmp_path_factory.mktemp("sessions"))
     yield wb
     wb.stop()
 

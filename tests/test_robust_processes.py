@@ -11,7 +11,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
+from conftest import free_port
 
 from mocpp_app.coverage.service import CoverageWorkerError, VisibilityService
 from mocpp_app.errors import MocppError
@@ -425,12 +425,6 @@ BENCH_SCRIPT = textwrap.dedent(
         main()
     """
 )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_workbench_stopped_leaves_no_process(tmp_path):

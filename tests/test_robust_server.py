@@ -31,7 +31,7 @@ import trimesh
 import viser
 import websockets.exceptions
 import websockets.sync.client
-from conftest import wait
+from conftest import free_port, start_workbench, wait
 
 from mocpp_app.app.charts import front_figure
 from mocpp_app.app.server import Workbench
@@ -44,24 +44,9 @@ LIMIT = 2 * 2**20
 PROTOCOL = f"viser-v{viser.__version__}"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    wb = Workbench(
-        "sphere",
-        port=_free_port(),
-        sessions=tmp_path_factory.mktemp("sessions"),
-        settings=SMALL,
-        verbose=False,
-        max_upload_bytes=LIMIT,
-        chart_interval=0.2,
-    )
-    wait(lambda: wb.state.problem is not None)
+    wb = start_workbench(tmp_path_factory.mktemp("sessions"), max_upload_bytes=LIMIT, chart_interval=0.2)
     yield wb
     wb.stop()
 
@@ -162,7 +147,7 @@ def test_foreign_origin_wrong_host_and_bad_token_are_refused(bench):
 
 
 def test_no_token_keeps_the_origin_check(tmp_path):
-    wb = Workbench("sphere", port=_free_port(), sessions=tmp_path, settings=SMALL, verbose=False, token=None)
+    wb = Workbench("sphere", port=free_port(), sessions=tmp_path, settings=SMALL, verbose=False, token=None)
     try:
         assert wb.url() == f"http://127.0.0.1:{wb.port}/"
         with ws_connect(wb, token=None) as conn:
@@ -268,7 +253,7 @@ def test_uploads_refused_early_and_kept_by_hash(bench, tmp_path):
 
     # a new server on the same sessions folder reopens the session on the kept mesh
     other = Workbench(
-        "sphere", port=_free_port(), sessions=bench.state.sessions.root, settings=SMALL, verbose=False
+        "sphere", port=free_port(), sessions=bench.state.sessions.root, settings=SMALL, verbose=False
     )
     try:
         assert any(label.startswith("upload: crate") for label in other.structure_dd.options)

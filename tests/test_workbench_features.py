@@ -6,11 +6,10 @@ wording and stable run colours (issue 16)."""
 from __future__ import annotations
 
 import json
-import socket
 import time
 
 import pytest
-from conftest import wait
+from conftest import start_workbench, wait
 
 from mocpp_app.app.mission_panel import FORMAT_LABELS, load_kept, mission_path
 from mocpp_app.app.server import Workbench
@@ -21,23 +20,9 @@ SMALL = ModelSettings(resolution=64)
 ORIGIN = "63.4305, 10.3951, 5"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    wb = Workbench(
-        "sphere",
-        port=_free_port(),
-        sessions=tmp_path_factory.mktemp("sessions"),
-        settings=SMALL,
-        verbose=False,
-        chart_interval=0.2,
-    )
-    wait(lambda: wb.state.problem is not None)
+    wb = start_workbench(tmp_path_factory.mktemp("sessions"), chart_interval=0.2)
     yield wb
     wb.stop()
 

@@ -4,11 +4,10 @@ selection and stepping, export, sessions, comparison, and the controls generated
 from __future__ import annotations
 
 import dataclasses
-import socket
 
 import numpy as np
 import pytest
-from conftest import wait
+from conftest import free_port, wait
 
 from mocpp_app.app.charts import front_figure
 from mocpp_app.app.state import WorkbenchState
@@ -149,18 +148,12 @@ def test_bad_planner_params_are_one_line_errors(state):
         state.start_run("no-such-planner", {}, seed=0)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_controls_come_from_declarations():
     import viser
 
     from mocpp_app.app.controls import PlannerControls, SettingsControls
 
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     try:
         settings = SettingsControls(server.gui, ModelSettings(), lambda _e: None)
         assert set(settings.handles) == {f.name for f in dataclasses.fields(ModelSettings)}
@@ -179,7 +172,7 @@ def test_click_bridge_payloads_are_parsed():
 
     from mocpp_app.app.plotly_click import PREFIX, PlotlyClickBridge
 
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     clicks, keys = [], []
     try:
         bridge = PlotlyClickBridge(server, clicks.append, keys.append)
