@@ -1,3 +1,3 @@
-from mocpp_app.cli import main
+from mocpp_app.cli import entry
 
-raise SystemExit(main())
+raise SystemExit(entry())

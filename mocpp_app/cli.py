@@ -16,6 +16,7 @@ import os
 import pkgutil
 import signal
 import sys
+import threading
 from typing import Any, TextIO
 
 from mocpp_app import __version__, commands
@@ -106,8 +107,17 @@ def _error(message: Any) -> int:
     return 2
 
 
-def main(argv: list[str] | None = None) -> int:
-    from mocpp_app.commands.common import CancelOnSignal, prepare_outputs
+def entry() -> int:
+    """The console script `mocpp` (and `python -m mocpp_app`)."""
+    return main(process_exit=True)
+
+
+def main(argv: list[str] | None = None, process_exit: bool = False) -> int:
+    """Run one command; its exit code. `process_exit` (the `mocpp` and `python -m mocpp_app` entry
+    points): the process ends after this, so a late signal no longer interrupts anything but the
+    exit path (the coverage workers' shutdown at exit): it is ignored there, and the command's own
+    result (its file written, its exit code) stands instead of a bare "killed by SIGTERM"."""
+    from mocpp_app.commands.common import CANCEL_SIGNALS, CancelOnSignal, prepare_outputs
 
     saved = sys.stdout, sys.stderr
     sys.stdout, sys.stderr = SafeStream(sys.stdout), SafeStream(sys.stderr)
@@ -142,7 +152,11 @@ def main(argv: list[str] | None = None) -> int:
             first = str(exc).splitlines()[0][:200] if str(exc) else ""
             return _error(f"unexpected {type(exc).__name__}: {first} (MOCPP_DEBUG=1 shows the traceback)")
     finally:
-        signals.__exit__(None, None, None)
+        if process_exit and threading.current_thread() is threading.main_thread():
+            for sig in CANCEL_SIGNALS:  # never back to the default (killing) disposition
+                signal.signal(sig, signal.SIG_IGN)
+        else:
+            signals.__exit__(None, None, None)
         for stream in (sys.stdout, sys.stderr):
             with contextlib.suppress(Exception):
                 stream.flush()

@@ -465,3 +465,25 @@ def test_session_listing_skips_unsafe_links_and_flags_corrupt_files(tmp_path, ru
             store.load(sid)
     with pytest.raises(MocppError, match="plans"):
         store.load("corrupt")
+
+
+def test_a_signal_during_the_exit_path_does_not_override_the_result(tmp_path):
+    """Once the command's work is done (its file written), a late SIGTERM no longer kills the
+    process with the default disposition: the exit code is the command's own."""
+    import textwrap
+
+    script = tmp_path / "late.py"
+    script.write_text(
+        textwrap.dedent(
+            """
+            import atexit, os, signal, sys, time
+            from mocpp_app import cli
+            atexit.register(lambda: (os.kill(os.getpid(), signal.SIGTERM), time.sleep(0.3)))
+            sys.argv = ["mocpp", "structures", "--quiet"]
+            raise SystemExit(cli.entry())
+            """
+        )
+    )
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, (done.returncode, done.stderr)
+    assert "sphere" in done.stdout
