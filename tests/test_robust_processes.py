@@ -182,7 +182,10 @@ def test_a_killed_worker_is_replaced_between_and_during_batches(service, edges, 
     wait_dead(old[0])  # dead, not reaped: the service's pool is its parent
     assert same(service.compute(edges[:40]), reference[:40])
     assert service.worker_restarts == 1
-    assert len(service.lines) == 1 and "killed by signal 9 (SIGKILL)" in service.lines[0]
+    # The cause, from the dead worker's exit code; rarely the executor reaps it first (then the
+    # code is unknown and the line says only that a worker died).
+    cause = ("killed by signal 9 (SIGKILL)", "a coverage worker died;")
+    assert len(service.lines) == 1 and any(c in service.lines[0] for c in cause)
     assert "restarted the coverage workers" in service.lines[0]
     assert_all_gone(old)  # the other old worker went with its pool
     assert {p.pid for p in pool_workers(service)}.isdisjoint(p.pid for p in old)
@@ -201,7 +204,8 @@ def test_a_killed_worker_is_replaced_between_and_during_batches(service, edges, 
     done = time.monotonic()
     assert killed and killed[0] < done
     assert same(out, reference)
-    assert service.worker_restarts == 2 and "signal 9" in service.restart_reasons[1]
+    assert service.worker_restarts == 2
+    assert "signal 9" in service.restart_reasons[1] or service.restart_reasons[1] == "a coverage worker died"
     assert len(service.lines) == 2
 
 

@@ -27,6 +27,7 @@ import weakref
 from collections.abc import Callable
 from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from typing import Any
 
 import numpy as np
 
@@ -256,6 +257,7 @@ class VisibilityService:
         self._local: CoverageEngine | None = None
         self._pool: ProcessPoolExecutor | None = None
         self._pool_lock = threading.Lock()
+        self._workers: dict[int, dict[int, Any]] = {}  # id(pool) -> pid -> process (_seen_workers)
         self._closes = 0  # bumped by close(): a batch that sees its pool go away then stops
         self.edges_computed = 0
         self.frames_rendered = 0
@@ -350,15 +352,19 @@ class VisibilityService:
                     for k, piece in enumerate(pieces):
                         if results[k] is None:
                             futures.append((k, pool.submit(_work, piece)))
+                self._seen_workers(pool)
                 for k, fut in futures:
                     limit = self.piece_timeout_s + self.frame_timeout_s * _frames(pieces[k])
                     limit += self.start_timeout_s if fresh else 0.0
                     results[k] = fut.result(timeout=limit)
                     fresh = False
                 return results
-            except (BrokenProcessPool, CancelledError, RuntimeError) as exc:
-                # RuntimeError: a submit to a pool that close() (in another thread) shut down
-                if not isinstance(exc, BrokenProcessPool | CancelledError) and self._closes == closes:
+            except (BrokenProcessPool, CancelledError, RuntimeError, OSError) as exc:
+                # RuntimeError: a submit to a pool that close() (in another thread) shut down.
+                # OSError: a submit that respawns a worker of a pool whose pipes died with the old
+                # workers, before the pool itself noticed it is broken ("handle is closed").
+                fails = isinstance(exc, BrokenProcessPool | CancelledError | OSError)
+                if not fails and self._closes == closes:
                     raise
             except TimeoutError:
                 hung = limit
@@ -384,13 +390,23 @@ class VisibilityService:
                 f"(restart {restarts} of at most {self.max_restarts} in this batch)"
             )
 
+    def _seen_workers(self, pool: ProcessPoolExecutor) -> list:
+        """Every worker process `pool` has had (the executor drops a dead one from its list, and
+        the reason a pool broke is in that one's exit code)."""
+        seen = self._workers.setdefault(id(pool), {})
+        for p in _processes(pool):
+            seen[p.pid] = p
+        for key in [k for k in self._workers if k != id(pool) and k != id(self._pool)]:
+            del self._workers[key]  # pools long gone
+        return list(seen.values())
+
     def _discard(self, pool: ProcessPoolExecutor, hung: float) -> str:
         """Stop a broken pool, or a hung one (`hung`: the time limit a piece ran out of; its workers
         are killed), and say why it went."""
         with self._pool_lock:
             if self._pool is pool:
                 self._pool = None
-        procs = _processes(pool)
+        procs = self._seen_workers(pool)  # a dead worker may have left the pool's own list already
         if hung:
             alive = ", ".join(str(p.pid) for p in procs if p.exitcode is None)
             _stop(pool, procs, grace=0.0, kill=True)
