@@ -27,7 +27,6 @@ import weakref
 from collections.abc import Callable
 from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any
 
 import numpy as np
 
@@ -257,7 +256,6 @@ class VisibilityService:
         self._local: CoverageEngine | None = None
         self._pool: ProcessPoolExecutor | None = None
         self._pool_lock = threading.Lock()
-        self._workers: dict[int, dict[int, Any]] = {}  # id(pool) -> pid -> process (_seen_workers)
         self._closes = 0  # bumped by close(): a batch that sees its pool go away then stops
         self.edges_computed = 0
         self.frames_rendered = 0
@@ -359,6 +357,8 @@ class VisibilityService:
                     results[k] = fut.result(timeout=limit)
                     fresh = False
                 return results
+            except TimeoutError:  # before OSError, its base class since Python 3.11
+                hung = limit
             except (BrokenProcessPool, CancelledError, RuntimeError, OSError) as exc:
                 # RuntimeError: a submit to a pool that close() (in another thread) shut down.
                 # OSError: a submit that respawns a worker of a pool whose pipes died with the old
@@ -366,8 +366,6 @@ class VisibilityService:
                 fails = isinstance(exc, BrokenProcessPool | CancelledError | OSError)
                 if not fails and self._closes == closes:
                     raise
-            except TimeoutError:
-                hung = limit
             for k, fut in futures:  # keep what finished before the pool went
                 if results[k] is None and fut.done() and not fut.cancelled() and fut.exception() is None:
                     results[k] = fut.result()
@@ -390,14 +388,13 @@ class VisibilityService:
                 f"(restart {restarts} of at most {self.max_restarts} in this batch)"
             )
 
-    def _seen_workers(self, pool: ProcessPoolExecutor) -> list:
+    @staticmethod
+    def _seen_workers(pool: ProcessPoolExecutor) -> list:
         """Every worker process `pool` has had (the executor drops a dead one from its list, and
-        the reason a pool broke is in that one's exit code)."""
-        seen = self._workers.setdefault(id(pool), {})
+        the reason a pool broke is in that one's exit code); kept on the pool object itself."""
+        seen = pool.__dict__.setdefault("_mocpp_seen_workers", {})
         for p in _processes(pool):
             seen[p.pid] = p
-        for key in [k for k in self._workers if k != id(pool) and k != id(self._pool)]:
-            del self._workers[key]  # pools long gone
         return list(seen.values())
 
     def _discard(self, pool: ProcessPoolExecutor, hung: float) -> str:
