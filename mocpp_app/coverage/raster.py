@@ -452,13 +452,7 @@ class RasterEngine:
             else:
                 id_prog = getattr(self, "_id", None)
                 marking = getattr(self, "_marking", None)
-            for k in range(len(group)):
-                chunks = np.flatnonzero(in_view[k])
-                self.frames_rendered += 1
-                if len(chunks) == 0:
-                    continue
-                mvp = (proj @ look_at(group.eyes[k], group.forward[k], group.up[k])).T.astype("f4").tobytes()
-                runs = self._runs(chunks)
+            for k, mvp, runs in self._frames(group, proj, in_view):
                 fbo.use()
                 self._bits.bind_to_storage_buffer(1)
                 if group.limited:
@@ -497,18 +491,15 @@ class RasterEngine:
             proj = perspective(cam.tan_half_fov, cam.near, cam.far, cam.tan_half_v)
             in_view, rects = self._cull(group)
             id_prog = self._quality_program("id") if group.limited else self._id
-            for k in range(len(group)):
-                chunks = np.flatnonzero(in_view[k])
-                self.frames_rendered += 1
+            for k, mvp, runs in self._frames(group, proj, in_view):
                 x0, y0, x1, y1 = (int(c) for c in rects[k])
-                if len(chunks) == 0 or x1 <= x0 or y1 <= y0:
+                if x1 <= x0 or y1 <= y0:
                     continue
-                mvp = (proj @ look_at(group.eyes[k], group.forward[k], group.up[k])).T.astype("f4").tobytes()
                 fbo.use()
                 fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
                 if group.limited:
                     self._set_quality(id_prog, group, k)
-                self._draw(id_prog, mvp, self._runs(chunks), self._passes)
+                self._draw(id_prog, mvp, runs, self._passes)
                 raw = fbo.read(viewport=(x0, y0, x1 - x0, y1 - y0), components=1, dtype=self._id_dtype)
                 image = np.frombuffer(raw, dtype=self._id_dtype)  # native order, as GL writes
                 # Only where the ID changes along the rows (as the compute scan): 4x fewer stores.
@@ -538,13 +529,7 @@ class RasterEngine:
             _, fbo = self._depth_target(cam.size)
             proj = perspective(cam.tan_half_fov, cam.near, cam.far, cam.tan_half_v)
             in_view, _ = self._cull(group)
-            for k in range(len(group)):
-                chunks = np.flatnonzero(in_view[k])
-                self.frames_rendered += 1
-                if len(chunks) == 0:
-                    continue
-                mvp = (proj @ look_at(group.eyes[k], group.forward[k], group.up[k])).T.astype("f4").tobytes()
-                runs = self._runs(chunks)
+            for k, mvp, runs in self._frames(group, proj, in_view):
                 fbo.use()
                 self._bits.bind_to_storage_buffer(1)
                 best.bind_to_storage_buffer(2)
@@ -580,6 +565,17 @@ class RasterEngine:
                     prog["id_offset"].value = int(start)
                 vao.render(moderngl.TRIANGLES, vertices=3 * int(count), first=3 * int(start))
         self.ctx.polygon_offset = (0.0, 0.0)
+
+    def _frames(self, group: CameraViews, proj: np.ndarray, in_view: np.ndarray):
+        """Every pose of `group` counts as a rendered frame; those with chunks in view yield (pose
+        index, its MVP matrix as bytes, the draw ranges of those chunks)."""
+        for k in range(len(group)):
+            chunks = np.flatnonzero(in_view[k])
+            self.frames_rendered += 1
+            if len(chunks) == 0:
+                continue
+            mvp = (proj @ look_at(group.eyes[k], group.forward[k], group.up[k])).T.astype("f4").tobytes()
+            yield k, mvp, self._runs(chunks)
 
     def _runs(self, chunks: np.ndarray):
         """Merge adjacent chunks into contiguous draw ranges (start face, face count)."""
