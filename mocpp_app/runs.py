@@ -436,6 +436,19 @@ def _check_history(c: _Checker, doc: dict) -> list[dict[str, Any]]:
     return out
 
 
+def _check_header(c: _Checker, doc: Any, fmt: str, what: str) -> dict[str, Any]:
+    """What run and plan files share: a JSON object of format `fmt` with a structure and settings
+    block; returns a copy with those two checked (the caller checks the rest)."""
+    if not isinstance(doc, dict):
+        raise c.fail(what, "must be a JSON object")
+    if doc.get("format") != fmt:
+        raise c.fail('"format"', f"must be {fmt!r}, got {_short(doc.get('format'))}")
+    out = dict(doc)
+    out["structure"] = _check_structure(c, doc)
+    out["settings"] = _check_settings(c, doc)
+    return out
+
+
 def validate_run(
     doc: Any, source: str | Path = "run file", yaw_of: Callable[[np.ndarray], Any] | None = None
 ) -> dict[str, Any]:
@@ -446,13 +459,7 @@ def validate_run(
     `yaw_of(points) -> headings`, a missing or mis-sized `yaw_deg` is recomputed instead of refused.
     """
     c = _Checker(source)
-    if not isinstance(doc, dict):
-        raise c.fail("the run file", "must be a JSON object")
-    if doc.get("format") != RUN_FORMAT:
-        raise c.fail('"format"', f"must be {RUN_FORMAT!r}, got {_short(doc.get('format'))}")
-    out = dict(doc)
-    out["structure"] = _check_structure(c, doc)
-    out["settings"] = _check_settings(c, doc)
+    out = _check_header(c, doc, RUN_FORMAT, "the run file")
     out["planner"] = _check_planner(c, doc)
     plans = doc.get("plans")
     if not isinstance(plans, list):
@@ -487,13 +494,7 @@ def read_run_file(path: str | Path, yaw_of: Callable[[np.ndarray], Any] | None =
 def validate_plan_file(doc: Any, source: str | Path = "plan file") -> dict[str, Any]:
     """A mocpp-plan/1 document checked (format, structure, settings, scores, waypoints, edges)."""
     c = _Checker(source)
-    if not isinstance(doc, dict):
-        raise c.fail("the plan file", "must be a JSON object")
-    if doc.get("format") != PLAN_FORMAT:
-        raise c.fail('"format"', f"must be {PLAN_FORMAT!r}, got {_short(doc.get('format'))}")
-    out = dict(doc)
-    out["structure"] = _check_structure(c, doc)
-    out["settings"] = _check_settings(c, doc)
+    out = _check_header(c, doc, PLAN_FORMAT, "the plan file")
     planner = doc.get("planner")
     if isinstance(planner, dict):
         planner = planner.get("name")
