@@ -33,6 +33,26 @@ COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e3
 PUBLISHED_HV = {"sphere": (108.4, 108.0), "ssiv": (38.2, 37.8), "manifold": (126.0, 124.8)}
 PUBLISHED_REF = (1.01, 215.0)
 
+# The paper's sample plans, (coverage score, energy) by planner, per structure (shared reference model).
+PUBLISHED_SAMPLES = {
+    "sphere": {
+        "circling": ((0.0, 119.3), (0.04, 38.7), (0.56, 13.2)),
+        "seeded MOEA": ((0.0, 47.9), (0.04, 25.0), (0.39, 9.8)),
+    },
+    "ssiv": {
+        "circling": ((0.22, 50.1), (0.23, 29.6), (0.34, 8.3)),
+        "sampling": ((0.20, 71.3), (0.31, 30.8)),
+        "seeded MOEA": ((0.22, 23.6), (0.23, 14.4), (0.25, 8.6)),
+    },
+    "manifold": {
+        "circling": ((0.20, 168.8), (0.26, 103.5), (0.59, 13.3)),
+        "sampling": ((0.15, 657.0), (0.28, 106.0), (0.60, 60.2)),
+        "seeded MOEA": ((0.20, 71.5), (0.27, 44.0), (0.41, 18.2)),
+    },
+}
+# The paper prints coverage scores to two decimals: a plan is "at" level c when its score rounds to <= c.
+SAMPLE_ROUNDING = 0.005
+
 
 @dataclass
 class RunData:
@@ -203,7 +223,30 @@ def summarize(
         "near_complete_pairwise": nc_pairs,
         "compare": None if compare is None else {"a": compare[0], "b": compare[1]},
         "published": _published(structure.get("name"), ref, treatments),
+        "published_samples": sample_levels(structure.get("name"), treatments),
     }
+
+
+def sample_levels(name: str | None, treatments: list[TreatmentData]) -> list[dict[str, Any]]:
+    """For each of the paper's sample plans on this structure, each treatment's cheapest plan at that
+    coverage level (score rounding to at most the sample's): median over runs (a run without such a
+    plan ranks worst, as for the near-complete energy), min, and how many runs have one."""
+    rows = []
+    for planner, samples in PUBLISHED_SAMPLES.get(name or "", {}).items():
+        for score, energy in samples:
+            ours = {}
+            for t in treatments:
+                e = np.array(
+                    [near_complete_energy(r.objectives, score + SAMPLE_ROUNDING - 1e-9) for r in t.runs]
+                )
+                ranked = np.where(np.isnan(e), np.inf, e)
+                ours[t.name] = {
+                    "median": _r(float(np.median(ranked)), 3) if len(e) else None,
+                    "min": _r(float(np.min(ranked)), 3) if len(e) else None,
+                    "runs": int(np.isfinite(e).sum()),
+                }
+            rows.append({"planner": planner, "coverage_score": score, "energy": energy, "ours": ours})
+    return rows
 
 
 def _rounded(pairs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -248,8 +291,10 @@ def _axes(fig, ref: np.ndarray, **kw) -> None:
     fig.update_yaxes(title_text="energy", range=[0, ref[1]], **kw)
 
 
-def figures(ref: np.ndarray, treatments: list[TreatmentData], compare) -> list[tuple[str, str, Any]]:
-    """(id, title, plotly figure) for the report."""
+def figures(
+    ref: np.ndarray, treatments: list[TreatmentData], compare, structure: str | None = None
+) -> list[tuple[str, str, Any]]:
+    """(id, title, plotly figure) for the report; `structure` names the paper's sample plans to draw."""
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
 
@@ -353,6 +398,28 @@ def figures(ref: np.ndarray, treatments: list[TreatmentData], compare) -> list[t
     _axes(fig, ref)
     fig.update_layout(height=320 * rows + 60, margin={"t": 40})
     figs.append(("eaf", "Best / median / worst attainment surfaces", fig))
+
+    # every treatment's median attainment surface on one plot, with the paper's sample plans
+    fig = go.Figure()
+    for i, t in enumerate(treatments):
+        x, y = staircase(attainment_surfaces(t.fronts(), {"median": 50.0})["median"], ref)
+        fig.add_trace(go.Scatter(x=x, y=y, mode="lines", line={"color": _color(i)}, name=f"{t.name} median"))
+    symbols = ("diamond", "square", "star", "triangle-up")
+    for k, (planner, samples) in enumerate(PUBLISHED_SAMPLES.get(structure or "", {}).items()):
+        pts = np.array(samples, dtype=float)
+        fig.add_trace(
+            go.Scatter(
+                x=pts[:, 0],
+                y=pts[:, 1],
+                mode="markers",
+                marker={"symbol": symbols[k % len(symbols)], "size": 10, "color": "#000"},
+                name=f"paper: {planner}",
+            )
+        )
+    _axes(fig, ref)
+    fig.update_layout(height=520, margin={"t": 30})
+    title = "Median attainment surfaces of every treatment, and the paper's sample plans"
+    figs.append(("medians", title, fig))
 
     # EAF difference
     if compare is not None:
@@ -579,6 +646,23 @@ def render_html(summary: dict[str, Any], figs: list[tuple[str, str, Any]]) -> st
             )
             + ".</p>"
         )
+    if s.get("published_samples"):
+        parts.append("<h2>Cheapest plans at the paper's sample coverage levels</h2>")
+        names = list(s["treatments"])
+        rows = []
+        for row in s["published_samples"]:
+            cells = [row["planner"], row["coverage_score"], row["energy"]]
+            for n in names:
+                o = row["ours"][n]
+                said = f"{_or_na(o['median'])} (min {o['min']}; {o['runs']})"
+                cells.append("none" if o["runs"] == 0 else said)
+            rows.append(cells)
+        parts.append(_table(["paper's plan", "coverage score", "energy", *names], rows))
+        parts.append(
+            "<p class='note'>Per treatment: the energy of each run's cheapest plan whose coverage score "
+            "rounds to at most the paper's (median over runs, a run without one ranked worst; min; runs "
+            "with one).</p>"
+        )
     for k, (fid, title, fig) in enumerate(figs):
         parts.append(f"<h2 id='{fid}'>{html.escape(title)}</h2>")
         parts.append(fig.to_html(full_html=False, include_plotlyjs=(k == 0), div_id=f"fig-{fid}"))
@@ -612,7 +696,7 @@ def build_report(
     meta, ref, treatments = load(out)
     pair = choose_compare([t.name for t in treatments], compare)
     summary = summarize(out, meta, ref, treatments, pair)
-    figs = figures(ref, treatments, pair)
+    figs = figures(ref, treatments, pair, (meta.get("structure") or {}).get("name"))
     html_path = Path(html_path) if html_path else out / "report.html"
     summary["report"] = str(html_path)
     summary["figures"] = [str(p) for p in (_write_pngs(out, figs) if pngs else [])]
