@@ -19,6 +19,7 @@ import plotly.graph_objects as go
 
 from mocpp_app.app.state import RunEntry, WorkbenchState
 
+# Short names for the chart legend and the tables (the dropdown and status say controls.PLANNER_WORDS).
 PLANNER_NAMES = {
     "nsga2": "NSGA-II",
     "moead": "MOEA/D",

@@ -13,8 +13,9 @@ import hashlib
 import re
 from pathlib import Path
 
+from mocpp_app.app.mesh_parse import read_mesh_bytes
 from mocpp_app.errors import MocppError
-from mocpp_app.geometry.structure import MAX_UPLOAD_BYTES, MESH_SUFFIXES, Structure, structure_from_bytes
+from mocpp_app.geometry.structure import MAX_UPLOAD_BYTES, MESH_SUFFIXES, Structure
 from mocpp_app.runs import read_json, write_bytes_atomic, write_json_atomic
 
 SHA = re.compile(r"^[0-9a-f]{64}$")
@@ -66,7 +67,8 @@ class MeshStore:
 
     def load(self, sha: str, **read: str) -> Structure:
         """The kept mesh with this hash, re-read and checked against the hash; `read` (units, up_axis)
-        says how to read it, as it did for the upload."""
+        says how to read it, as it did for the upload. Big files are parsed in a child process
+        (mesh_parse), so reopening one does not grow the server."""
         path = self._file(sha)
         if path is None:
             raise MocppError(f"no kept upload with sha256 {str(sha)[:12]}…")
@@ -76,7 +78,7 @@ class MeshStore:
         if hashlib.sha256(data).hexdigest() != sha:
             raise MocppError(f"kept upload {sha[:12]}… does not match its hash (changed on disk); not loaded")
         name = self.name_of(sha)
-        return structure_from_bytes(data, path.name, name=name, source=f"upload:{name}", **read)
+        return read_mesh_bytes(data, path.name, name=name, source=f"upload:{name}", **read)
 
     def list(self) -> list[str]:
         """sha256 of every kept upload (oldest first)."""

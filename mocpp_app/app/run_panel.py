@@ -11,7 +11,7 @@ from typing import Any
 import viser
 
 from mocpp_app.app.charts import PLANNER_NAMES
-from mocpp_app.app.controls import PlannerControls
+from mocpp_app.app.controls import PlannerControls, planner_label
 from mocpp_app.app.state import START_GUARD_S, RunEntry
 from mocpp_app.app.words import md_escape, progress_words
 from mocpp_app.errors import MocppError
@@ -33,19 +33,50 @@ class RunPanel:
         self._last_start = 0.0
         self._stop_key: str | None = None
         planners = self.state.planners()
-        names = list(planners) or ["(none)"]
-        self.planner_dd = gui.add_dropdown("planner", names, initial_value=names[0])
-        self.planner_dd.on_update(lambda _e: self.planner_controls.show(self.planner_dd.value))
+        # The dropdown shows the operator's names; what reaches the planner is the registered name.
+        self.planner_names = {planner_label(n, cls): n for n, cls in planners.items()}
+        labels = list(self.planner_names) or ["(none)"]
+        self.planner_dd = gui.add_dropdown(
+            "planner",
+            labels,
+            initial_value=labels[0],
+            hint="how plans are searched: evolutionary (NSGA-II, MOEA/D) trade coverage against energy "
+            "over generations; circling sweeps fly rings around the structure; sampling + tour IP "
+            "builds one plan per coverage target",
+        )
+        self.planner_dd.on_update(lambda _e: self.planner_controls.show(self.planner_name()))
         self.planner_controls = PlannerControls(gui, planners)
-        self.planner_controls.show(names[0])
-        self.seed_in = gui.add_number("random seed", 0, min=0, step=1, hint="same seed, same run")
-        self.start_btn = gui.add_button("Start", color="green", icon=viser.Icon.PLAYER_PLAY)
+        self.planner_controls.show(self.planner_name())
+        self.seed_in = gui.add_number(
+            "random seed",
+            0,
+            min=0,
+            step=1,
+            hint="the same seed with the same settings gives the same run. CLI: --seed",
+        )
+        self.start_btn = gui.add_button(
+            "Start",
+            color="green",
+            icon=viser.Icon.PLAYER_PLAY,
+            hint="start a run with the planner and values shown now (one run per press)",
+        )
         self.start_btn.on_click(self._on_start)
-        self.stop_btn = gui.add_button("Stop", color="red", icon=viser.Icon.PLAYER_STOP, disabled=True)
+        self.stop_btn = gui.add_button(
+            "Stop",
+            color="red",
+            icon=viser.Icon.PLAYER_STOP,
+            disabled=True,
+            hint="stop the run named on the button; it keeps the plans found so far",
+        )
         self.stop_btn.on_click(self._on_stop)
         self.progress = gui.add_progress_bar(0.0, animated=False)
         self.run_md = gui.add_markdown("no run yet")
         gui.add_markdown(SHARED_NOTE)
+
+    def planner_name(self) -> str:
+        """The registered name of the planner the dropdown shows (a script may also set the name)."""
+        value = self.planner_dd.value
+        return self.planner_names.get(value, value)
 
     async def _on_start(self, event: Any) -> None:
         """Runs in viser's event loop, so two presses are handled one after the other: the first
@@ -57,7 +88,7 @@ class RunPanel:
         self._start_pending = True
         self._last_start = now
         self.start_btn.disabled = True
-        name = self.planner_dd.value
+        name = self.planner_name()
         client = getattr(event, "client_id", None)
         try:
             params = self.planner_controls.values(name)
@@ -78,7 +109,7 @@ class RunPanel:
             self.state.set_error(str(exc))
         else:
             self.state.set_error("")
-            self.run_md.content = f"started **{entry.planner}** run `{entry.key}`"
+            self.run_md.content = f"started **{planner_label(entry.planner)}** run `{entry.key}`"
         finally:
             self._start_pending = False
             rest = max(0.0, START_GUARD_S - (time.monotonic() - self._last_start))
@@ -113,20 +144,58 @@ class RunPanel:
             hv, gen, ev = shown.hypervolume, shown.generation, shown.evaluations
             frac, status, err, elapsed = shown.fraction, shown.status, shown.error, shown.elapsed_s
             nfront, who, params = len(shown.front), shown.started_by, shown.describe()
-        pct = 100.0 * (frac if frac is not None else (0.0 if shown.active else 1.0))
-        self.progress.value = float(pct)
+            restarts, proxy = list(shown.restarts), shown.proxy
+            extra = dict((shown.run or {}).get("extra") or {})
+        pct = run_percent(status, frac)
+        self.progress.value = pct
         self.progress.animated = bool(shown.active)
         others = len(running) - (1 if shown.active else 0)
         text = (
             f"**{PLANNER_NAMES.get(shown.planner, shown.planner)}** `{shown.key}` — "
-            + progress_words(status, pct, frac, elapsed, gen, shown.params)
+            + progress_words(status, pct, frac, elapsed, gen, shown.params, ev)
             + (f" (started by browser {who})" if who is not None else "")
             + f"  \n{md_escape(params)}  \n"
             f"generation {gen} · evaluations {ev} · hypervolume {hv:.3f} (at this run's own reference point)"
             f" · front {nfront} · {elapsed:.1f} s"
         )
+        if proxy:
+            text += f"  \n{md_escape(proxy)}" + proxy_outcome(extra)
+        if restarts:
+            text += f"  \n<span style='color:#b26a00'>{restart_words(restarts)}</span>"
+        stopped_by = extra.get("stopped_by")
+        if stopped_by:
+            text += f"  \n<span style='color:#c62828'>stopped: {md_escape(str(stopped_by)[:200])}</span>"
         if others > 0:
             text += f"  \n{others} other run(s) running (select one of their plans to show and stop it)"
         if err:
             text += f"  \n<span style='color:#c62828'>{md_escape(err)}</span>"
         self.run_md.content = text
+
+
+def run_percent(status: str, frac: float | None) -> float:
+    """The progress bar's percent: a finished run is 100, a stopped one never is (it shows where it
+    stopped, below 100), a running one what its budget says so far."""
+    if status in ("finished", "reopened"):
+        return 100.0 if frac is None else max(0.0, min(100.0, 100.0 * frac))
+    if frac is None:
+        return 0.0
+    return max(0.0, min(99.0, 100.0 * frac))
+
+
+def restart_words(reasons: list[str]) -> str:
+    """ "coverage workers restarted 2 times; last: worker 1234 exited with code -9 ..."."""
+    last = md_escape(reasons[-1].split("; restarted")[0][:200])
+    times = "once" if len(reasons) == 1 else f"{len(reasons)} times"
+    return f"⚠ coverage workers restarted {times} (lost pieces redone); last: {last}"
+
+
+def proxy_outcome(extra: dict[str, Any]) -> str:
+    """What re-scoring the front on the full mesh found (run file's extra.proxy), or ""."""
+    report = extra.get("proxy")
+    if not isinstance(report, dict) or "worst_abs_difference" not in report:
+        return ""
+    try:
+        worst = float(report["worst_abs_difference"])
+    except (TypeError, ValueError):
+        return ""
+    return f"; re-scored: worst coverage-score difference proxy vs full {worst:.4f}"

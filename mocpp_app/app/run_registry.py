@@ -78,6 +78,8 @@ class RunEntry:
     live: tuple = ()  # PlanRecords of the latest streamed front (Progress.plans), while running
     live_uids: tuple[str, ...] = ()  # plan_uid of each live record
     error: str = ""
+    restarts: list[str] = field(default_factory=list)  # why the coverage workers were restarted
+    proxy: str = ""  # the planning proxy, said in words ("" = planned on the full mesh)
     thread: threading.Thread | None = None
     _uids: dict[int, str] = field(default_factory=dict)  # run-file plan id -> uid (of `run`)
     _uids_of: int = 0  # id() of the run dict _uids belongs to
@@ -174,7 +176,16 @@ class RunRegistry:
 
         problem = None
         try:
-            problem = self.sibling_problem(entry.problem)
+            proxy, _note = self.proxy_for(entry.problem.structure)
+            if proxy is not None:
+                with self.lock:
+                    entry.proxy = (
+                        f"planned on a proxy of {proxy.triangles} of {entry.problem.structure.triangles} "
+                        "triangles; the front is re-scored on the full mesh at the end"
+                    )
+                    self.version += 1
+            problem = self.sibling_problem(entry.problem, proxy=proxy)
+            self._watch_restarts(entry, problem)
             result, run = execute_run(
                 problem,
                 entry.planner,
@@ -215,6 +226,23 @@ class RunRegistry:
             self._remap_selection(entry)
             self.version += 1
         self._notify("runs")
+
+    def _watch_restarts(self, entry: RunEntry, problem: InspectionProblem) -> None:
+        """Keep every coverage-worker restart of this run's problem (and of its full-mesh problem)
+        in the entry, for the run's status line; the service still says it on stderr too."""
+        services = [problem.visibility]
+        if problem.proxy is not None:
+            services.append(problem.full().visibility)
+        for service in services:
+            said = service.on_restart
+
+            def on_restart(message: str, said=said) -> None:
+                with self.lock:
+                    entry.restarts.append(message)
+                    self.version += 1
+                said(message)
+
+            service.on_restart = on_restart
 
     def _on_progress(self, entry: RunEntry, progress: Progress) -> None:
         live = tuple(getattr(progress, "plans", ()) or ())

@@ -16,6 +16,7 @@ import contextlib
 import threading
 import time
 import traceback
+from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -25,7 +26,7 @@ from mocpp_app.app.refine_job import RefineJob, Refining
 from mocpp_app.app.run_registry import PALETTE, RunEntry, RunRegistry, execute_run, plan_uid
 from mocpp_app.app.selection import PlanSelection, Selection
 from mocpp_app.app.session_io import SessionIO
-from mocpp_app.app.structure_state import StructureState
+from mocpp_app.app.structure_state import MAX_PROBLEMS, StructureState
 from mocpp_app.geometry.structure import Structure
 from mocpp_app.problem import InspectionProblem
 from mocpp_app.runs import SessionStore
@@ -59,7 +60,12 @@ class WorkbenchState(StructureState, RunRegistry, PlanSelection, Refining, Sessi
         settings: ModelSettings | None = None,
         engine: str = "auto",
         workers: int = 1,
+        decimate: int | None = None,
+        no_decimate: bool = False,
+        max_problems: int = MAX_PROBLEMS,
     ) -> None:
+        """`decimate` / `no_decimate`: the planning proxy, as `mocpp plan --decimate N / --no-decimate`
+        (default: a proxy above the CLI's triangle budget); `max_problems`: the problem cache's bound."""
         self.lock = threading.RLock()
         self.sessions = sessions
         self.engine = engine
@@ -74,7 +80,11 @@ class WorkbenchState(StructureState, RunRegistry, PlanSelection, Refining, Sessi
         self.refining: RefineJob | None = None
         self.reachable: dict[str, Any] | None = None  # {token, status, fraction, mask, seconds, error}
         self.version = 0  # bumped whenever something the chart shows changes
-        self._problems: dict[tuple, InspectionProblem] = {}
+        self._problems: OrderedDict[tuple, InspectionProblem] = OrderedDict()  # LRU, at most max_problems
+        self.max_problems = max(1, int(max_problems))
+        self.decimate, self.no_decimate = decimate, bool(no_decimate)
+        self._proxies: OrderedDict[tuple, tuple] = OrderedDict()  # (geometry key, target) -> (proxy, note)
+        self._proxy_lock = threading.Lock()
         self._inspector = ThreadPoolExecutor(max_workers=1, thread_name_prefix="workbench-inspector")
         self._inspect_problems: dict[int, InspectionProblem] = {}  # touched only on the inspector
         self._build_token = 0

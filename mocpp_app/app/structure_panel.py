@@ -10,6 +10,7 @@ from typing import Any
 import viser
 
 from mocpp_app.app.controls import SettingsControls
+from mocpp_app.app.mesh_parse import read_mesh_bytes
 from mocpp_app.app.scene import frame_camera
 from mocpp_app.app.words import md_escape
 from mocpp_app.errors import MocppError
@@ -19,7 +20,6 @@ from mocpp_app.geometry.structure import (
     Structure,
     bundled_names,
     load_structure,
-    structure_from_bytes,
     unit_hint,
 )
 from mocpp_app.settings import ModelSettings
@@ -124,9 +124,8 @@ class StructurePanel:
         read = self.read_options()
 
         def job() -> None:
-            structure = structure_from_bytes(
-                content, name, name=Path(name).stem, source=f"upload:{name}", **read
-            )
+            # Parsed in a child process when big (mesh_parse): the server does not keep its garbage.
+            structure = read_mesh_bytes(content, name, name=Path(name).stem, source=f"upload:{name}", **read)
             sha = self.meshes.keep(content, name, structure.name)
             if sha != structure.sha256:
                 raise MocppError(f"{name}: the kept copy does not match the upload")
