@@ -12,7 +12,7 @@ import viser
 from mocpp_app.app.controls import SettingsControls
 from mocpp_app.app.mesh_parse import read_mesh_bytes
 from mocpp_app.app.scene import frame_camera
-from mocpp_app.app.words import md_escape
+from mocpp_app.app.words import duration, md_escape
 from mocpp_app.errors import MocppError
 from mocpp_app.geometry.structure import (
     UNITS,
@@ -199,7 +199,14 @@ class StructurePanel:
             return "reachable coverage: after the grid"
         if r["status"] == "computing":
             took = time.monotonic() - r["started"]
-            return f"reachable coverage: computing in the background ({took:.0f} s)…"
+            done = r.get("fraction_done")
+            if not done:
+                return f"reachable coverage: computing in the background ({duration(took)} so far)…"
+            left = took * (1.0 - done) / done
+            return (
+                f"reachable coverage: computing in the background: {100 * done:.0f} % · "
+                f"about {duration(left)} left"
+            )
         if r["status"] == "failed":
             return f"reachable coverage: not computed ({md_escape(r['error'])})"
         return (

@@ -206,7 +206,9 @@ class StructureState:
             # Worker processes: moderngl holds the GIL, and one long batch in a server thread would
             # freeze the page (and every run's thread) until it is done.
             prob = self.sibling_problem(base, workers=max(2, self.workers))
-            fraction, mask = reachable_coverage(prob)
+            fraction, mask = reachable_coverage(
+                prob, progress=lambda d, n: self._reachable_progress(token, d, n)
+            )
             result = {"status": "ready", "fraction": float(fraction), "mask": np.asarray(mask, bool)}
         except Exception as exc:  # noqa: BLE001 - said in the page; inspection works without it
             if not isinstance(exc, MocppError):
@@ -223,6 +225,15 @@ class StructureState:
             self.reachable = {"token": token, "seconds": time.monotonic() - started, **result}
             self.version += 1
         self._notify("reachable")
+
+    def _reachable_progress(self, token: int, done: int, total: int) -> None:
+        """How far the reachable coverage is (waypoints rendered of all), for percent and time left."""
+        with self.lock:
+            r = self.reachable
+            if r is None or r.get("token") != token or r.get("status") != "computing" or total <= 0:
+                return
+            r["fraction_done"] = min(1.0, done / total)
+            self.version += 1
 
     def reachable_mask(self) -> np.ndarray | None:
         with self.lock:

@@ -26,6 +26,7 @@ import json
 import os
 import time
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -116,9 +117,16 @@ def cache_path(problem, headings: int = 8, resolution: int | None = None) -> Pat
     return None if folder is None else folder / f"reachable-{_key(problem, headings, res)}.npz"
 
 
-def reachable(problem, headings: int = 8, use_disk: bool = True, resolution: int | None = None) -> Reachable:
+def reachable(
+    problem,
+    headings: int = 8,
+    use_disk: bool = True,
+    resolution: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> Reachable:
     """The reachable set of `problem`: every grid waypoint's views rendered at the model's resolution
-    (or `resolution`, a quicker, coarser estimate), memoised on the problem, cached on disk."""
+    (or `resolution`, a quicker, coarser estimate), memoised on the problem, cached on disk.
+    `progress(done, total)` (optional) hears the waypoints done as the computation goes."""
     res = problem.settings.resolution if resolution is None else int(resolution)
     if resolution is None and problem.settings.rig is not None:
         res = 0  # 0: each of the rig's cameras at its own resolution
@@ -128,17 +136,22 @@ def reachable(problem, headings: int = 8, use_disk: bool = True, resolution: int
     path = cache_path(problem, headings, res) if use_disk else None
     result = _load(problem, path) if path is not None else None
     if result is None:
-        result = _compute(problem, headings, res)
+        result = _compute(problem, headings, res, progress)
         if path is not None:
             _save(path, result)
     memo[(headings, res)] = result
     return result
 
 
-def reachable_coverage(problem, headings: int = 8, use_disk: bool = True) -> tuple[float, np.ndarray]:
+def reachable_coverage(
+    problem,
+    headings: int = 8,
+    use_disk: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[float, np.ndarray]:
     """(area fraction, (F,) bool mask) of the triangles some camera sees from some candidate waypoint
     at some heading (the two-pass computation, memoised and cached on disk)."""
-    r = reachable(problem, headings, use_disk)
+    r = reachable(problem, headings, use_disk, progress=progress)
     return r.fraction, r.mask
 
 
@@ -208,14 +221,25 @@ def _witnesses(rows: list[np.ndarray], n_faces: int) -> np.ndarray:
     return out
 
 
-def _compute(problem, headings: int, resolution: int) -> Reachable:
+PROGRESS_STEPS = 20  # with a progress callback, the waypoints are rendered in about this many batches
+
+
+def _compute(problem, headings: int, resolution: int, progress=None) -> Reachable:
     t0 = time.perf_counter()
     points = problem.grid.points
     n_faces = problem.structure.triangles
     service = problem.visibility
     frames0 = service.frames_rendered
     views = waypoint_views(problem, points, headings, resolution=resolution or None)
-    rows = service.visible_sets(_per_point_groups(views, len(points)))
+    groups = _per_point_groups(views, len(points))
+    if progress is None:
+        rows = service.visible_sets(groups)
+    else:  # same sets, in batches of waypoints, so the caller can say how far it is
+        rows = []
+        step = max(1, -(-len(groups) // PROGRESS_STEPS))
+        for i in range(0, len(groups), step):
+            rows += service.visible_sets(groups[i : i + step])
+            progress(min(i + step, len(groups)), len(groups))
     seen = np.zeros(n_faces, dtype=bool)
     for r in rows:
         seen[r] = True
