@@ -1,5 +1,6 @@
 """The Inspect folder: choosing a plan (chart click, slider, arrow keys, step buttons), drawing it with
-its coverage, saying its scores, downloading it or its run, and refining it."""
+its coverage (or its best GSD), saying its scores, flying it with what its cameras see
+(playback.py, camera_panel.py), downloading it or its run, and refining it."""
 
 from __future__ import annotations
 
@@ -13,8 +14,12 @@ from typing import Any
 import numpy as np
 import viser
 
+from mocpp_app.app.camera_panel import CameraPanel
+from mocpp_app.app.colouring import COLOUR_BY, bin_colours, face_colours, gsd_legend, gsd_scale
+from mocpp_app.app.playback import Playback
 from mocpp_app.app.state import Selection
 from mocpp_app.app.words import md_escape
+from mocpp_app.coverage.snapshots import SnapshotTrack, plan_track
 from mocpp_app.errors import MocppError
 
 PROMPT = "click a point of the front (or use the slider / arrow keys)"
@@ -40,6 +45,22 @@ class InspectPanel:
             lambda e: self.submit_select(lambda: self.state.step(-1 if "◀" in e.target.value else 1))
         )
         self.inspect_md = gui.add_markdown(PROMPT)
+        self.colour_dd = gui.add_dropdown(
+            "colour by",
+            COLOUR_BY,
+            initial_value=COLOUR_BY[0],
+            hint="covered / missed triangles, or each covered triangle by the finest ground sampling "
+            "distance (mm per pixel) the plan images it at",
+        )
+        self.colour_dd.on_update(
+            lambda _e: self.bench.executor.submit(self.bench._guarded, self._apply_colouring)
+        )
+        self.gsd_md = gui.add_markdown("", visible=False)
+        self._gsd: tuple | None = None  # (selection seq, GsdScale, engine) of the shown plan
+        self._track: tuple | None = None  # (structure, SnapshotTrack) of the shown plan
+        with gui.add_folder("Fly the plan · camera views"):
+            self.playback = Playback(gui, bench.scene, self._on_pose)
+            self.camera = CameraPanel(gui)
         self.export_plan_btn = gui.add_button("Download plan", icon=viser.Icon.DOWNLOAD, disabled=True)
         self.export_plan_btn.on_click(self._on_export_plan)
         self.export_run_btn = gui.add_button("Download run file", icon=viser.Icon.DOWNLOAD, disabled=True)
@@ -65,6 +86,19 @@ class InspectPanel:
         self.refine_btn.disabled = True
         self.bench.mission.on_selection(None)
         self.inspect_md.content = PROMPT
+        self._drop_plan_views()
+
+    def close(self) -> None:
+        self.playback.close()
+        self.camera.close()
+
+    def _drop_plan_views(self) -> None:
+        """The flight, the camera images and the GSD colouring belong to one plan: drop them."""
+        self.playback.clear()
+        self.camera.clear()
+        self._track = None
+        self._gsd = None
+        self.gsd_md.visible = False
 
     # -- choosing ----------------------------------------------------------------------------------------
     def on_chart_click(self, payload: dict[str, Any]) -> None:
@@ -134,12 +168,97 @@ class InspectPanel:
             with self.state.lock:
                 sel.rendered = True
                 self.shown = (sel.run_key, sel.uid)
+            self._gsd = None
+            self.camera.clear()
+            if prob is not None and len(points) >= 2:
+                s = prob.settings
+                path = prob.positions(points)[0]
+                track = plan_track(path, s.cameras(), prob.structure.centre, s.snapshot_spacing, s.limits)
+                self._track = (prob.structure, track)
+                self.playback.load(track, 0.6 * spacing)
+            else:
+                self._track = None
+                self.playback.clear()
+            if self.colour_dd.value != COLOUR_BY[0]:
+                self.bench.executor.submit(self.bench._guarded, self._apply_colouring)
+            else:
+                self.gsd_md.visible = False
             self.last_selection_ms = 1000.0 * (time.perf_counter() - t0)
             self.refresh_text(force=True)
             self.export_plan_btn.disabled = False
             self.refine_btn.disabled = self.state.runs[sel.run_key].active
             self.bench.mission.on_selection(sel.run_key)
             self.state._bump()
+
+    # -- flying it, what the cameras see, colour by best GSD ---------------------------------------------
+    def _on_pose(self, index: int) -> None:
+        """The vehicle reached (or was scrubbed to) snapshot `index`: show what its cameras see."""
+        shown = self._track
+        if shown is not None:
+            structure, track = shown
+            self.camera.request(structure, track, index, self._face_colours)
+
+    def _face_colours(self) -> np.ndarray:
+        """(F, 3) the colours the 3D view gives the shown plan's triangles now."""
+        with self.state.lock:
+            sel = self.state.selection
+            covered = sel.covered if sel is not None else None
+            seq = sel.seq if sel is not None else -1
+        shown = self._track
+        n = shown[0].triangles if shown is not None else (0 if covered is None else len(covered))
+        gsd = self._gsd
+        scale = gsd[1] if gsd is not None and gsd[0] == seq and self.colour_dd.value != COLOUR_BY[0] else None
+        return face_colours(n, covered, self.state.reachable_mask(), scale)
+
+    def _apply_colouring(self) -> None:
+        """Covered / missed, or the best GSD of the shown plan (measured on the inspector thread, the
+        one the page's plan evaluations run on, so the websocket handlers never wait for it)."""
+        if self.colour_dd.value == COLOUR_BY[0]:
+            self.bench.scene.hide_gsd()
+            self.gsd_md.visible = False
+            self.camera.refresh()
+            return
+        with self.state.lock:
+            sel = self.state.selection
+            if sel is None or not sel.rendered or sel.covered is None or self.shown != (sel.run_key, sel.uid):
+                self.gsd_md.content = "best GSD: select a plan on this structure first"
+                self.gsd_md.visible = True
+                return
+            entry = self.state.runs[sel.run_key]
+            seq, covered = sel.seq, sel.covered
+            points = np.asarray(sel.plan["waypoints"], float).reshape(-1, 3)
+        base = self.state.problem_of(entry)
+        if base is None:
+            return
+        cached = self._gsd
+        if cached is None or cached[0] != seq:
+            self.gsd_md.content = f"measuring the best GSD of {sel.name}…"
+            self.gsd_md.visible = True
+            gsd, engine = self.state._inspector.submit(self._best_gsd, base, points).result()
+            cached = (seq, gsd_scale(gsd, covered, base.face_areas), engine)
+        with self.state.lock:
+            current = self.state.selection
+            if current is None or current.seq != seq:
+                return  # another plan was chosen meanwhile: its own job colours it
+        self._gsd = cached
+        if self.colour_dd.value == COLOUR_BY[0]:
+            return  # switched back meanwhile
+        _, scale, engine = cached
+        self.bench.scene.show_gsd(scale.masks(), bin_colours(scale))
+        self.gsd_md.content = gsd_legend(scale, engine)
+        self.gsd_md.visible = True
+        self.camera.refresh()
+
+    def _best_gsd(self, base: Any, points: np.ndarray) -> tuple[np.ndarray, str]:
+        """On the inspector thread only (its problems' engines stay on it), as plan evaluation."""
+        prob = self.state._inspect_problems.get(id(base))
+        if prob is None:
+            prob = self.state._inspect_problems[id(base)] = self.state.sibling_problem(base)
+        return prob.best_gsd(points)
+
+    @property
+    def track(self) -> SnapshotTrack | None:
+        return self._track[1] if self._track is not None else None
 
     # -- what is shown -----------------------------------------------------------------------------------
     def update_slider(self) -> None:

@@ -1,4 +1,5 @@
-"""The 3D scene: structure mesh, covered-triangle overlay, candidate grid, bounding box, selected plan.
+"""The 3D scene: structure mesh, covered-triangle overlay, candidate grid, bounding box, selected plan,
+the best-GSD colouring of its triangles, and the vehicle flying it with its cameras' frusta.
 
 Nodes are created once per structure and then updated by assigning handle properties (viser sends
 only the changed props), never removed and re-added per selection.
@@ -22,6 +23,19 @@ PATH = (30, 60, 200)
 COLLIDING = (230, 30, 30)
 HEADING = (250, 170, 20)
 BOX = (120, 120, 120)
+VEHICLE = (250, 200, 40)
+FRUSTA = ((240, 140, 20), (20, 170, 230), (230, 60, 160), (120, 200, 60))  # camera 1, 2, ...
+
+
+def camera_wxyz(forward: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """viser's orientation (w, x, y, z) of a camera looking along `forward` with image-up `up`:
+    viser's frusta look along their local +z with +y pointing down the image (OpenCV)."""
+    from viser import transforms as tf
+
+    f = np.asarray(forward, float) / np.linalg.norm(forward)
+    u = np.asarray(up, float) / np.linalg.norm(up)
+    right = np.cross(f, u)
+    return tf.SO3.from_matrix(np.stack([right, -u, f], axis=1)).wxyz
 
 
 def box_segments(bounds: np.ndarray) -> np.ndarray:
@@ -57,6 +71,12 @@ class SceneView:
         self._mesh = self._overlay = self._grid = self._box = self._unreachable = None
         self._edges = self._waypoints = self._arrows = None
         self._offset_vertices: np.ndarray | None = None
+        self._gsd: list = []  # one overlay per best-GSD bin (made when first needed)
+        self._covered_shown = False
+        self._vehicle = None
+        self._frusta: list = []
+        self._frusta_key: tuple = ()
+        self.vehicle_position: np.ndarray | None = None  # where the vehicle is drawn (tests read it)
         self.rendered_selection: int = 0  # id of the last selection drawn (for tests and latency)
         server.scene.set_up_direction("+z")
 
@@ -71,6 +91,8 @@ class SceneView:
             self._offset_vertices = v + normals * np.float32(1e-3 * max(structure.longest_side, 1e-6))
             self.server.scene.reset()
             self._edges = self._waypoints = self._arrows = self._grid = None
+            self._gsd, self._vehicle, self._frusta, self._frusta_key = [], None, [], ()
+            self.vehicle_position = None
             self._mesh = self.server.scene.add_mesh_simple(
                 "/structure/mesh", v, f, color=NEUTRAL, flat_shading=True, side="double"
             )
@@ -158,9 +180,10 @@ class SceneView:
 
     def clear_plan(self) -> None:
         with self._lock, self.server.atomic():
-            for h in (self._edges, self._waypoints, self._arrows, self._overlay):
+            for h in (self._edges, self._waypoints, self._arrows, self._overlay, *self._gsd):
                 if h is not None:
                     h.visible = False
+            self._covered_shown = False
             if self._mesh is not None:
                 self._mesh.color = NEUTRAL
 
@@ -217,17 +240,118 @@ class SceneView:
 
     def _draw_coverage(self, covered: np.ndarray | None) -> None:
         assert self._structure is not None and self._mesh is not None and self._overlay is not None
+        for h in self._gsd:  # a new plan: its GSD colouring (if asked) comes when measured
+            h.visible = False
         if covered is None:
             self._mesh.color = NEUTRAL
-            self._overlay.visible = False
+            self._overlay.visible = self._covered_shown = False
             return
         mask = np.asarray(covered, bool)
         self._mesh.color = UNCOVERED
         if mask.any():
             self._overlay.faces = self._structure.faces[mask].astype(np.uint32)
-            self._overlay.visible = True
+            self._overlay.visible = self._covered_shown = True
         else:
-            self._overlay.visible = False
+            self._overlay.visible = self._covered_shown = False
+
+    # -- best GSD colouring -----------------------------------------------------------------------------
+    def show_gsd(self, masks: list[np.ndarray], colours: list[tuple[int, int, int]]) -> None:
+        """Colour the covered triangles by GSD bin (one overlay per bin, in place of the covered one)."""
+        with self._lock:
+            if self._structure is None or self._overlay is None:
+                return
+            faces = self._structure.faces.astype(np.uint32)
+            with self.server.atomic():
+                while len(self._gsd) < len(masks):
+                    self._gsd.append(
+                        self.server.scene.add_mesh_simple(
+                            f"/structure/gsd/{len(self._gsd)}",
+                            self._offset_vertices,
+                            faces[:1],
+                            color=COVERED,
+                            flat_shading=True,
+                            side="double",
+                            visible=False,
+                        )
+                    )
+                for i, h in enumerate(self._gsd):
+                    mask = masks[i] if i < len(masks) else None
+                    if mask is None or len(mask) != len(faces) or not mask.any():
+                        h.visible = False
+                        continue
+                    h.faces = faces[np.asarray(mask, bool)]
+                    h.color = tuple(int(c) for c in colours[i])
+                    h.visible = True
+                self._overlay.visible = False
+            self.server.flush()
+
+    def hide_gsd(self) -> None:
+        """Back to covered / missed colouring."""
+        with self._lock, self.server.atomic():
+            for h in self._gsd:
+                h.visible = False
+            if self._overlay is not None:
+                self._overlay.visible = self._covered_shown
+
+    @property
+    def gsd_shown(self) -> bool:
+        return any(h.visible for h in self._gsd)
+
+    # -- the vehicle --------------------------------------------------------------------------------------
+    def show_vehicle(
+        self,
+        position: np.ndarray,
+        orientations: list[np.ndarray],
+        lenses: list[tuple[float, float]],
+        size: float,
+    ) -> None:
+        """The vehicle at `position` with one frustum per camera: `orientations` (w, x, y, z) and
+        `lenses` (vertical FOV in radians, aspect width / height) per camera; `size` (m) scales both."""
+        pos = np.asarray(position, dtype=np.float64)
+        key = (tuple((round(f, 6), round(a, 6)) for f, a in lenses), round(float(size), 6))
+        with self._lock:
+            if self._structure is None:
+                return
+            scene = self.server.scene
+            with self.server.atomic():
+                if self._vehicle is None:
+                    self._vehicle = scene.add_icosphere(
+                        "/vehicle/body", radius=1.0, color=VEHICLE, subdivisions=2, scale=0.35 * size
+                    )
+                if key != self._frusta_key:
+                    for h in self._frusta:
+                        h.remove()
+                    self._frusta = [
+                        scene.add_camera_frustum(
+                            f"/vehicle/camera{i}",
+                            fov=float(fov),
+                            aspect=float(aspect),
+                            scale=1.6 * size,
+                            thickness=2.5,
+                            thickness_units="screen",
+                            color=FRUSTA[i % len(FRUSTA)],
+                            cast_shadow=False,
+                            receive_shadow=False,
+                        )
+                        for i, (fov, aspect) in enumerate(lenses)
+                    ]
+                    self._vehicle.scale = 0.35 * size
+                    self._frusta_key = key
+                self._vehicle.position = tuple(pos)
+                self._vehicle.visible = True
+                for h, q in zip(self._frusta, orientations):
+                    h.position = tuple(pos)
+                    h.wxyz = tuple(np.asarray(q, float))
+                    h.visible = True
+            self.vehicle_position = pos
+            self.server.flush()
+
+    def hide_vehicle(self) -> None:
+        with self._lock, self.server.atomic():
+            for h in (self._vehicle, *self._frusta):
+                if h is not None:
+                    h.visible = False
+            self.vehicle_position = None
 
 
 def frame_camera(client: viser.ClientHandle, structure: Structure) -> None:

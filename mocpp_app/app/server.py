@@ -253,6 +253,7 @@ class Workbench:
             self.scene.set_unreachable(self.state.reachable_mask())
             self.structure_panel.update()
             self.inspect_panel.refresh_text(force=True)
+            self.inspect_panel.camera.refresh()  # the images colour unreachable triangles too
 
     def _publish(self, fig: go.Figure, keys: list[str]) -> None:
         """Throttled page update: chart, run status, progress, comparison table, slider range."""
@@ -295,6 +296,7 @@ class Workbench:
 
     def stop(self) -> None:
         self.publisher.stop()
+        self.inspect_panel.close()
         self.state.close()
         self.executor.shutdown(wait=False, cancel_futures=True)
         self.server.stop()
