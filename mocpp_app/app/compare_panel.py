@@ -28,7 +28,12 @@ class ComparePanel:
         self.keys: list[str] = []
         self.front_panel = gui.add_panel()
         with self.front_panel.add_tab("Pareto front", viser.Icon.CHART_DOTS):
-            self.zoom_bg = gui.add_button_group("zoom", list(ZOOMS))
+            self.zoom_bg = gui.add_button_group(
+                "zoom",
+                list(ZOOMS),
+                hint="whole front, or the near-complete corner (coverage score near 0) where the plans "
+                "worth flying are",
+            )
             self.zoom_bg.on_click(self._on_zoom)
             self.chart = gui.add_plotly(go.Figure(), aspect=0.7, config={"displayModeBar": False})
             gui.add_markdown("<small>click a point to fly that plan; ← → step along the front</small>")

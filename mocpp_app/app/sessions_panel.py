@@ -26,11 +26,23 @@ class SessionsPanel:
         self.bench = bench
         self.state = bench.state
         self._lock = threading.Lock()
-        self._rows: dict[tuple, str] = {}
-        self.sessions_dd = gui.add_dropdown("session", ["(none)"], initial_value="(none)")
-        refresh = gui.add_button("Refresh list", icon=viser.Icon.REFRESH)
+        self._rows: dict[tuple, tuple[str, str]] = {}  # (id, mtime, size) -> (table row, dropdown label)
+        self.ids: dict[str, str] = {}  # dropdown label -> session id
+        self.sessions_dd = gui.add_dropdown(
+            "session",
+            ["(none)"],
+            initial_value="(none)",
+            hint="a kept run: date and time, structure, planner and the end of its id (newest first)",
+        )
+        refresh = gui.add_button(
+            "Refresh list", icon=viser.Icon.REFRESH, hint="read the sessions folder again"
+        )
         refresh.on_click(lambda _e: self.refresh())
-        self.open_btn = gui.add_button("Open session", icon=viser.Icon.FOLDER_OPEN)
+        self.open_btn = gui.add_button(
+            "Open session",
+            icon=viser.Icon.FOLDER_OPEN,
+            hint="show the chosen run's front with its structure and model settings",
+        )
         self.open_btn.on_click(self.on_open)
         self.sessions_md = gui.add_markdown(f"folder: `{self.state.sessions.root}`")
 
@@ -42,7 +54,12 @@ class SessionsPanel:
         checked = self.state.sessions.list_checked()
         ids = [sid for sid, error in checked if error is None]
         bad = [(sid, error) for sid, error in checked if error is not None]
-        opts = ids or ["(none)"]
+        labels: dict[str, str] = {}
+        for sid in ids:
+            label = self._label(sid)
+            labels[label if label not in labels else sid] = sid
+        self.ids = labels
+        opts = list(labels) or ["(none)"]
         if tuple(self.sessions_dd.options) != tuple(opts):
             self.sessions_dd.options = opts
         self.open_btn.disabled = not ids
@@ -60,36 +77,49 @@ class SessionsPanel:
                 text += f"\n\n(newest {SESSIONS_SHOWN} shown; all are in the list above)"
         self.sessions_md.content = text
 
+    def session_id(self, value: str) -> str:
+        """The session id a dropdown value names (scripts may also set the id itself)."""
+        return self.ids.get(value, value)
+
+    def _label(self, sid: str) -> str:
+        return self._described(sid)[1] or sid
+
     def _row(self, sid: str) -> str:
-        """One line of the sessions table (cached by the run file's mtime and size)."""
+        return self._described(sid)[0]
+
+    def _described(self, sid: str) -> tuple[str, str]:
+        """(table row, dropdown label) of one session (cached by the run file's mtime and size)."""
         try:
             st = self.state.sessions.path(sid).stat()
         except (MocppError, OSError):
-            return ""
+            return "", ""
         key = (sid, st.st_mtime_ns, st.st_size)
         row = self._rows.get(key)
         if row is None:
             try:
                 run = self.state.sessions.load(sid)
             except MocppError:
-                return ""
+                return "", ""
             planner = run["planner"].get("name", "?")
             running = sid in {e.key for e in self.state.running()}
             status = "cancelled" if run.get("cancelled") else ("running" if running else "done")
             front = sum(1 for p in run["plans"] if p.get("nondominated"))
             hv = run.get("hypervolume")
             when = f"{sid[:4]}-{sid[4:6]}-{sid[6:8]} {sid[9:11]}:{sid[11:13]}" if sid[:8].isdigit() else "?"
-            row = (
-                f"| {when} `{sid[-6:]}` | {md_escape(str(run['structure'].get('name', '?'))[:24])} "
+            structure = str(run["structure"].get("name", "?"))[:24]
+            line = (
+                f"| {when} `{sid[-6:]}` | {md_escape(structure)} "
                 f"| {md_escape(PLANNER_NAMES.get(planner, planner))} | {status} | {front} "
                 f"| {'–' if hv is None else f'{hv:.2f}'} |"
             )
+            label = f"{when} · {structure} · {PLANNER_NAMES.get(planner, planner)} · {sid[-6:]}"
+            row = (line, label)
             if status != "running":
                 self._rows[key] = row
         return row
 
     def on_open(self, event: Any) -> None:
-        sid = self.sessions_dd.value
+        sid = self.session_id(self.sessions_dd.value)
         if sid == "(none)":
             return
 

@@ -39,7 +39,12 @@ class StructurePanel:
         self.uploads: dict[str, str] = {}  # structure dropdown label -> sha256 of a kept upload
         for sha in self.meshes.list():
             self.uploads[self.upload_label(sha)] = sha
-        self.structure_dd = gui.add_dropdown("structure", self.options(), initial_value=bundled_names()[0])
+        self.structure_dd = gui.add_dropdown(
+            "structure",
+            self.options(),
+            initial_value=bundled_names()[0],
+            hint="the structure to inspect: a bundled one or a mesh uploaded here (kept by its content)",
+        )
         self.structure_dd.on_update(self._on_pick)
         self.upload = gui.add_upload_button(
             "Upload mesh",
@@ -49,15 +54,23 @@ class StructurePanel:
         )
         self.upload.on_upload(self._on_upload)
         self.units_dd = gui.add_dropdown(
-            "upload units", list(UNITS), initial_value="m", hint="the file's length unit"
+            "upload units",
+            list(UNITS),
+            initial_value="m",
+            hint="the length unit the file is written in (CAD exports are often mm); read as metres",
         )
         self.up_dd = gui.add_dropdown(
-            "upload up axis", list(UP_AXES), initial_value="z", hint="the file's up direction"
+            "upload up axis",
+            list(UP_AXES),
+            initial_value="z",
+            hint="the file's up direction (photogrammetry and many CAD tools write y up); shown z up",
         )
         self.units_dd.on_update(self._on_read_options)
         self.up_dd.on_update(self._on_read_options)
         self.structure_md = gui.add_markdown("loading…")
-        frame = gui.add_button("Frame structure", icon=viser.Icon.FOCUS_CENTERED, hint="fill the view")
+        frame = gui.add_button(
+            "Frame structure", icon=viser.Icon.FOCUS_CENTERED, hint="fill the 3D view with the structure"
+        )
         frame.on_click(self._on_frame)
         self.grid_cb = gui.add_checkbox("show grid", True, hint="draw the candidate waypoints")
         self.grid_cb.on_update(lambda _e: bench.scene.set_grid_visible(self.grid_cb.value))
