@@ -3,7 +3,9 @@ selection and stepping, export, sessions, comparison, and the controls generated
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -211,3 +213,141 @@ def test_the_same_file_read_in_other_units_is_another_structure(tmp_path):
             reopened.close()
     finally:
         st.close()
+
+
+# -- bounds, proxy, worker restarts, uploads (issue 14 leftovers, issue 19 in the workbench) ----------
+def test_problem_cache_is_bounded_lru_and_keeps_what_is_in_use(tmp_path):
+    """At most max_problems problems stay cached; the least recently used one that nothing shows or
+    runs on is closed (its coverage service refuses work), the shown one is never evicted."""
+    st = WorkbenchState(SessionStore(tmp_path / "sessions"), SMALL, max_problems=2)
+    sphere = load_structure("sphere")
+    try:
+        st.build_grid(st.set_structure(sphere))
+        shown = st.problem
+        probs = [st.problem_for(sphere, SMALL.replace(volume_scaling=v)) for v in (300.0, 400.0, 500.0)]
+        assert st.cached_problems() == 2
+        assert shown in st._problems.values() and probs[-1] in st._problems.values()
+        assert probs[0] not in st._problems.values() and probs[1] not in st._problems.values()
+        assert probs[0].visibility._closes > 0 and probs[1].visibility._closes > 0
+        assert shown.visibility._closes == 0 and probs[-1].visibility._closes == 0
+        # a hit is "recently used": asking for the 500 one again, then a new one, evicts the other
+        again = st.problem_for(sphere, SMALL.replace(volume_scaling=500.0))
+        assert again is probs[-1]
+        st.problem_for(sphere, SMALL.replace(volume_scaling=600.0))
+        assert st.cached_problems() == 2 and probs[-1] not in st._problems.values()
+        assert shown in st._problems.values()  # in use: kept whatever its age
+        # the shown problem still works after all this
+        assert st.problem.evaluate(st.problem.grid.points[:3]).energy > 0
+    finally:
+        st.close()
+
+
+def test_a_run_on_a_big_mesh_plans_on_the_proxy_and_is_rescored_on_the_full_mesh(tmp_path):
+    """Above the budget (here --decimate 300 on the 960-triangle sphere) a workbench run plans on
+    the proxy, says so, and its run file has full-mesh scores, as `mocpp plan` does."""
+    from mocpp_app.app.run_panel import proxy_outcome
+
+    st = WorkbenchState(SessionStore(tmp_path / "sessions"), SMALL, decimate=300)
+    try:
+        st.build_grid(st.set_structure(load_structure("sphere")))
+        entry = st.start_run("circling", {}, 0)
+        wait(lambda: not entry.active, timeout=120)
+        assert entry.status == "finished", entry.error
+        assert "proxy of" in entry.proxy and "of 960 triangles" in entry.proxy
+        report = entry.run["extra"]["proxy"]
+        assert report["full_triangles"] == 960 and report["proxy_triangles"] <= 300
+        assert "worst coverage-score difference" in proxy_outcome(entry.run["extra"])
+        plan = entry.front_plans()[0]
+        full = st.problem.evaluate(np.asarray(plan["waypoints"], float))
+        assert full.coverage_score == pytest.approx(plan["coverage_score"], abs=1e-6)
+        # the proxy is made once per mesh: a second run reuses it
+        assert len(st._proxies) == 1
+    finally:
+        st.close()
+    small = WorkbenchState(SessionStore(tmp_path / "s2"), SMALL)  # default budget: the sphere is small
+    try:
+        small.build_grid(small.set_structure(load_structure("sphere")))
+        entry = small.start_run("circling", {}, 0)
+        wait(lambda: not entry.active, timeout=120)
+        assert entry.proxy == "" and "proxy" not in entry.run.get("extra", {})
+    finally:
+        small.close()
+
+
+def test_coverage_worker_restarts_reach_the_run_status(tmp_path):
+    """A coverage worker killed mid-run is replaced (the run finishes) and the reason reaches the
+    run's entry and its status words."""
+    import psutil
+
+    from mocpp_app.app.run_panel import restart_words
+
+    needs("nsga2")
+    st = WorkbenchState(SessionStore(tmp_path / "sessions"), SMALL, workers=2)
+    me = psutil.Process()
+    try:
+        st.build_grid(st.set_structure(load_structure("sphere")))
+        wait(lambda: (st.reachable or {}).get("status") in ("ready", "failed"), timeout=180)
+        time.sleep(0.5)  # the reachable pool's workers are gone
+        before = {p.pid for p in me.children(recursive=True)}
+        entry = st.start_run("nsga2", {"generations": 400, "pop_size": 12, "seeded": False}, seed=3)
+
+        def new_workers():
+            out = []
+            for p in me.children(recursive=True):
+                with contextlib.suppress(psutil.NoSuchProcess):
+                    if p.pid not in before and "spawn_main" in " ".join(p.cmdline()) and p.num_threads() >= 2:
+                        out.append(p)
+            return out
+
+        wait(lambda: len(new_workers()) >= 2 and entry.generation >= 2, timeout=120)
+        victim = new_workers()[0]
+        victim.kill()
+        wait(lambda: entry.restarts or not entry.active, timeout=120)
+        st.stop_run(entry.key)
+        wait(lambda: not entry.active, timeout=120)
+        assert entry.restarts, "the restart was not recorded"
+        assert str(victim.pid) in entry.restarts[0]
+        words = restart_words(entry.restarts)
+        assert words.startswith("⚠ coverage workers restarted once") and str(victim.pid) in words
+        assert entry.status == "cancelled" and entry.front_plans()
+    finally:
+        st.close()
+
+
+def _ascii_ball(subdivisions: int) -> bytes:
+    import trimesh
+
+    text = trimesh.creation.icosphere(subdivisions, radius=3.0).export(file_type="stl_ascii")
+    return text.encode() if isinstance(text, str) else text
+
+
+def test_big_uploads_are_parsed_in_a_child_process(tmp_path):
+    """An upload over INPROCESS_MAX_BYTES is read by a child process: the same Structure as reading
+    it here, the server's memory does not take the parse's garbage, a broken file is one line."""
+    import psutil
+
+    from mocpp_app.app.mesh_parse import INPROCESS_MAX_BYTES, parse_mesh_bytes, read_mesh_bytes
+    from mocpp_app.app.meshstore import MeshStore
+    from mocpp_app.geometry.structure import structure_from_bytes
+
+    data = _ascii_ball(5)  # 20480 triangles, about 5 MB of text
+    assert len(data) > INPROCESS_MAX_BYTES
+    rss = psutil.Process().memory_info().rss
+    got = read_mesh_bytes(data, "ball.stl", name="ball", source="upload:ball.stl", units="cm")
+    grown = psutil.Process().memory_info().rss - rss
+    want = structure_from_bytes(data, "ball.stl", name="ball", source="upload:ball.stl", units="cm")
+    assert got.sha256 == want.sha256 and got.geometry_key == want.geometry_key
+    assert np.array_equal(got.vertices, want.vertices) and np.array_equal(got.faces, want.faces)
+    assert got.closed_outward and got.units == "cm" and got.notes == want.notes
+    assert grown < 40 * 2**20, f"the server grew {grown / 2**20:.0f} MB reading a {len(data) >> 20} MB upload"
+    # a kept upload re-read on reopen goes the same way
+    store = MeshStore(tmp_path / "sessions")
+    sha = store.keep(data, "ball.stl", "ball")
+    assert store.load(sha, units="cm").geometry_key == want.geometry_key
+    # broken files: one line each, from the child
+    broken = data[: len(data) // 2].replace(b"vertex", b"vertex nan", 50)
+    for bad, name in ((broken + b"x" * INPROCESS_MAX_BYTES, "half.stl"), (b"\0" * (2 << 20), "zeros.ply")):
+        with pytest.raises(MocppError) as err:
+            parse_mesh_bytes(bad, name)
+        message = str(err.value)
+        assert "\n" not in message and message.startswith(name) and "Traceback" not in message
