@@ -1,7 +1,7 @@
 """Build the test structures for the inspection planner and write them as binary PLY.
 
 Run with ``python assets/make_structures.py [NAME ...]`` (all of them without names). The script is
-fully deterministic (no randomness).
+fully deterministic (no randomness, but for make_photoscan's seeded noise).
 Units are metres, z is up, every structure stands on z = 0 and is centred at x = y = 0.
 
 * ``sphere.ply``   - UV sphere, radius 10 m, exactly 960 triangles.
@@ -10,6 +10,8 @@ Units are metres, z is up, every structure stands on z = 0 and is centred at x =
 * ``statue.ply``   - dense, compact, open statue-like relief, about 2.6 x 2.6 x 3.2 m, 80,128 triangles.
 * ``make_scan(n)`` - a photogrammetry-scale open scan (>= 2M triangles), not written here: the
   benchmarks build it when they need it (``mocpp bench coverage --scan N``).
+* ``make_photoscan(n)`` - a photogrammetry-like scan (y up, noisy, holes, many pieces), not written
+  here either (``mocpp bench dense``); its noise comes from a seeded generator.
 
 Parts are simply concatenated (no booleans), so they overlap and touch each other. That is on purpose:
 the planner must cope with surfaces no outside camera can see (plate undersides on the seabed, pipe
@@ -300,6 +302,65 @@ def make_scan(triangles=2_000_000):
     n_around = int(round(np.sqrt(triangles / 2.0)))
     n_rows = max(3, int(round((triangles - n_around) / (2 * n_around))) + 1)
     return finish([relief_dome(n_around, n_rows, 20.0, 14.0, 0.6, seed_phase=0.7)])
+
+
+def _noisy_rock(rng, centre, radii, subdivisions):
+    """A lumpy ellipsoid (a boulder as a scan sees it): an icosphere scaled and jittered."""
+    rock = trimesh.creation.icosphere(subdivisions=subdivisions)
+    v = rock.vertices * radii * (1.0 + 0.12 * rng.standard_normal((len(rock.vertices), 1)))
+    return trimesh.Trimesh(v + centre, rock.faces, process=False)
+
+
+def make_photoscan(triangles=2_000_000, seed=19):
+    """A photogrammetry-like scan of about `triangles` triangles (at least 2M for the benchmarks), as
+    RealityCapture or Metashape export one: y up (load with ``--up-axis y``), noisy (every vertex
+    jittered by about 1 cm), open (no bottom, holes where the cameras saw nothing), many pieces (a
+    ground patch cut around a folded mound, boulders sunk into it, small floaters above the surface).
+    About 64 x 64 x 14 m. Deterministic: a seeded generator. Not committed: made when a bench needs it
+    (``mocpp bench dense``)."""
+    rng = np.random.default_rng(seed)
+    # About 74% mound, 18% ground (22% before its cut), 8% boulders, the rest floaters.
+    n_around = int(round(np.sqrt(0.76 * triangles / 2.0)))
+    n_rows = max(3, int(round((0.76 * triangles - n_around) / (2 * n_around))) + 1)
+    mound = relief_dome(n_around, n_rows, 20.0, 14.0, 0.6, seed_phase=0.7)
+    mv, mf = np.asarray(mound.vertices), np.asarray(mound.faces)
+    # Holes: faces whose centroid falls in a few discs on the mound's flanks are gone.
+    centroid = mv[mf].mean(axis=1)
+    holes = [(0.6, 5.0, 1.5), (2.4, 9.0, 1.0), (4.1, 3.0, 2.0), (5.3, 11.5, 0.8)]  # (angle, z, radius)
+    keep = np.ones(len(mf), dtype=bool)
+    for angle, z, radius in holes:
+        d = ((np.arctan2(centroid[:, 1], centroid[:, 0]) - angle + np.pi) % (2 * np.pi) - np.pi) * 18.0
+        keep &= np.hypot(d, centroid[:, 2] - z) > radius
+    mound = trimesh.Trimesh(mv, mf[keep], process=False)
+    # Ground: a gently undulating heightfield, cut inside the mound's foot (the two overlap there).
+    side = int(round(np.sqrt(0.22 * triangles / 2.0)))
+    g = np.linspace(-32.0, 32.0, side + 1)
+    gx, gy = np.meshgrid(g, g)
+    gz = 0.15 * np.sin(gx / 5.0) * np.cos(gy / 7.0) - 0.05
+    gv = np.column_stack((gx.ravel(), gy.ravel(), gz.ravel()))
+    i = (np.arange(side)[:, None] * (side + 1) + np.arange(side)[None, :]).ravel()
+    gf = np.concatenate(
+        (np.column_stack((i, i + 1, i + side + 2)), np.column_stack((i, i + side + 2, i + side + 1)))
+    )
+    gc = gv[gf].mean(axis=1)
+    ground = trimesh.Trimesh(gv, gf[np.hypot(gc[:, 0], gc[:, 1]) > 15.0], process=False)
+    # Boulders around the mound, half sunk in the ground.
+    n_rocks = max(1, int(0.08 * triangles / 5120))
+    angle = rng.uniform(0, 2 * np.pi, n_rocks)
+    dist = rng.uniform(23.0, 30.0, n_rocks)
+    rocks = [
+        _noisy_rock(rng, [d * np.cos(a), d * np.sin(a), 0.0], rng.uniform(0.4, 1.5, 3), 4)
+        for a, d in zip(angle, dist)
+    ]
+    # Floaters: small blobs hovering 0.3-1 m off the mound (reconstruction noise in the air).
+    n_float = max(1, int(0.02 * triangles / 320))
+    at = mound.vertices[rng.integers(0, len(mound.vertices), n_float)]
+    out = at * (1.0 + rng.uniform(0.02, 0.05, (n_float, 1)))
+    floaters = [_noisy_rock(rng, c, rng.uniform(0.05, 0.2, 3), 2) for c in out]
+    mesh = trimesh.util.concatenate([mound, ground, *rocks, *floaters])
+    v = np.asarray(mesh.vertices) + 0.01 * rng.standard_normal((len(mesh.vertices), 3))
+    v[:, 2] -= v[:, 2].min()
+    return trimesh.Trimesh(v[:, [0, 2, 1]] * [1.0, 1.0, -1.0], mesh.faces, process=False)  # z up -> y up
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -446,3 +446,29 @@ def test_an_experiment_on_a_millimetre_mesh_reads_it_in_millimetres(tmp_path: Pa
         [*base, "--units", "cm", "--runs", "2"], capture_output=True, text=True, timeout=300
     )
     assert again.returncode == 2 and "--units mm" in again.stderr
+
+
+def test_experiment_decimate_reaches_every_run_in_a_pool(tmp_path: Path) -> None:
+    """`--decimate N`: each run (here in a 2-process pool, so through the Job) plans on an N-triangle
+    proxy and its run file holds full-mesh scores with the proxy's report; the experiment file
+    records N, and resuming with another choice is refused."""
+    out = tmp_path / "exp"
+    base = ["experiment", "--structure", "sphere", "--resolution", "32", "--treatments", "circling"]
+    base += ["--out", str(out), "--quiet"]
+    done = mocpp(*base, "--runs", "2", "--workers", "2", "--decimate", "300")
+    assert done.returncode == 0, done.stderr
+    assert json.loads((out / "experiment.json").read_text())["decimate"] == 300
+    from mocpp_app.geometry.structure import load_structure
+    from mocpp_app.problem import InspectionProblem
+
+    with InspectionProblem(load_structure("sphere"), ModelSettings(resolution=32)) as full:
+        for i in (0, 1):
+            run = read_run_file(out / "runs" / "circling" / f"{i}.json")
+            proxy = run["extra"]["proxy"]
+            assert proxy["full_triangles"] == 960 and 200 <= proxy["proxy_triangles"] <= 300
+            assert len(proxy["coverage_score_full_minus_proxy"]) == len(run["plans"]) > 0
+            for plan in run["plans"]:  # the scores written are the full mesh's
+                score = full.evaluate(plan["waypoint_ids"]).coverage_score
+                assert plan["coverage_score"] == pytest.approx(score, abs=1e-6)
+    again = mocpp(*base, "--runs", "3", "--no-decimate")
+    assert again.returncode == 2 and "--decimate 300" in again.stderr

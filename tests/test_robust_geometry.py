@@ -108,7 +108,9 @@ def test_an_inside_out_sphere_is_flipped_and_scores_like_the_outward_one(tmp_pat
     notes: list[str] = []
     flipped = load_structure(stl(tmp_path / "inv.stl", inverted), warn=notes.append)
     assert flipped.flipped_bodies == 1 and flipped.closed_outward
-    assert notes == ["flipped 1 inside-out closed body of inv.stl"]
+    assert notes == [
+        "warning: inv.stl: flipped 1 inside-out closed body; `mocpp info --structure` lists every count"
+    ]
     settings = ModelSettings(resolution=64)
     c = sphere.centre
     inside = np.array([c + [-3, 0, 0], c + [3, 0, 0], c + [14, 0, 0], c + [14, 6, 0]])

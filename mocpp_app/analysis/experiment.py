@@ -202,6 +202,7 @@ class Job:
     termination: dict[str, Any] = field(default_factory=dict)
     planner_module: str | None = None  # imported first in the worker (planners defined outside mocpp)
     reading: dict[str, str] = field(default_factory=dict)  # how the mesh file is read: units, up axis
+    decimate: int | None = None  # plan on a proxy of this many triangles (geometry/proxy.py); None: full
 
 
 _PROBLEMS: dict[tuple, Any] = {}
@@ -215,16 +216,21 @@ def _problem_for(job: Job):
     from mocpp_app.problem import InspectionProblem
     from mocpp_app.settings import ModelSettings
 
-    key = (job.structure, json.dumps(job.settings, sort_keys=True), job.engine, job.workers)
-    key += (json.dumps(job.reading, sort_keys=True), threading.get_ident())
+    key = _problem_key(job)
     with _PROBLEMS_LOCK:
         problem = _PROBLEMS.get(key)
         if problem is None:
             while len(_PROBLEMS) >= 2:
                 _PROBLEMS.pop(next(iter(_PROBLEMS))).close()
             settings = ModelSettings.from_dict(job.settings)
+            structure = load_structure(job.structure, **job.reading)
+            proxy = None
+            if job.decimate is not None:  # the search sees the proxy; the run file gets full-mesh scores
+                from mocpp_app.geometry.proxy import decimate
+
+                proxy = decimate(structure, job.decimate)
             problem = InspectionProblem(
-                load_structure(job.structure, **job.reading), settings, engine=job.engine, workers=job.workers
+                structure, settings, engine=job.engine, workers=job.workers, proxy=proxy
             )
             _PROBLEMS[key] = problem
     return problem
@@ -232,9 +238,14 @@ def _problem_for(job: Job):
 
 def adopt_problem(job: Job, problem) -> None:
     """Let in-process runs reuse a problem the caller already built (same structure and settings)."""
-    key = (job.structure, json.dumps(job.settings, sort_keys=True), job.engine, job.workers)
     with _PROBLEMS_LOCK:
-        _PROBLEMS[key + (json.dumps(job.reading, sort_keys=True), threading.get_ident())] = problem
+        _PROBLEMS[_problem_key(job)] = problem
+
+
+def _problem_key(job: Job) -> tuple:
+    """What makes two jobs' problems the same, per thread (so each thread has its own)."""
+    key = (job.structure, json.dumps(job.settings, sort_keys=True), job.engine, job.workers)
+    return key + (json.dumps(job.reading, sort_keys=True), job.decimate, threading.get_ident())
 
 
 def run_job(job: Job, callback=None) -> dict[str, Any]:
@@ -291,6 +302,7 @@ class Experiment:
     engine: str = "auto"
     reference_point: tuple[float, float] | None = None
     structure_info: dict[str, Any] | None = None
+    decimate: int | None = None  # every run plans on a proxy of this many triangles (None: the full mesh)
 
     def jobs(self, workers: int = 1) -> list[Job]:
         """All runs, index-major so an interrupted experiment has balanced treatments."""
@@ -315,6 +327,7 @@ class Experiment:
                     termination=termination_spec(t.planner, t.params),
                     planner_module=None if module.startswith("mocpp_app.") else module,
                     reading=reading,
+                    decimate=self.decimate,
                 )
             )
         return out
@@ -331,6 +344,7 @@ class Experiment:
             "runs": self.runs,
             "base_seed": self.base_seed,
             "treatments": [t.to_dict() for t in self.treatments],
+            "decimate": self.decimate,
         }
 
 
@@ -353,6 +367,12 @@ def prepare(exp: Experiment) -> Experiment:
             raise MocppError(
                 f"{exp.out} holds an experiment on this mesh read with --units {was['units']} --up-axis"
                 f" {was['up_axis']}; give the same, or use a new --out"
+            )
+        if old.get("decimate") != exp.decimate:
+            was = old.get("decimate")
+            how = f"--decimate {was}" if was else "--no-decimate (on the full mesh)"
+            raise MocppError(
+                f"{exp.out} holds an experiment planned with {how}; give the same, or use a new --out"
             )
         if _settings_core(old.get("settings") or {}) != _settings_core(exp.settings):
             raise MocppError(f"{exp.out} holds an experiment with other model settings; use a new --out")

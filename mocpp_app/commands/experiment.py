@@ -67,7 +67,7 @@ def register(sub) -> None:
                 "(default 1: one run at a time, coverage on all cores)"
             )
     add_planner_params(p, load_planners())
-    p.set_defaults(func=run, out_kind="dir")
+    p.set_defaults(func=run, out_kind="dir", use_proxy=True)  # each run plans on a proxy above the budget
 
 
 def run(args) -> int:
@@ -123,6 +123,7 @@ def _run(args) -> int:
         engine=args.engine,
         reference_point=None,
         structure_info=problem.structure.describe(),
+        decimate=None if problem.proxy is None else _target(args, problem.structure.triangles),
     )
     exp.reference_point = tuple(float(v) for v in reference_point(problem))
     exp = prepare(exp)
@@ -192,6 +193,13 @@ def _run(args) -> int:
         )
         return 1
     return 0
+
+
+def _target(args, triangles: int) -> int | None:
+    """The proxy size the runs plan on (--decimate N, --no-decimate, else the automatic one)."""
+    from mocpp_app.geometry.proxy import proxy_target
+
+    return proxy_target(triangles, args.decimate, args.no_decimate)
 
 
 def _bar(frac: float, width: int = 20) -> str:

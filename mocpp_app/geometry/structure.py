@@ -6,7 +6,7 @@ import dataclasses
 import hashlib
 import io
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -55,51 +55,91 @@ def _merged_ids(vertices: np.ndarray) -> np.ndarray:
     return ids
 
 
-def _bodies(
-    vertices: np.ndarray, faces: np.ndarray, merge: bool
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(body label per face, closed per body, signed volume per body). A body is a set of faces
-    connected through edges shared by exactly two faces; it is closed when each of its directed
-    edges appears exactly once and its reverse exactly once in the whole mesh (watertight,
-    consistently wound, manifold). `merge` merges coincident vertices first (a triangle soup, as STL
-    stores it). Plain sorting throughout: memory stays a few arrays of 3 x faces integers."""
+@dataclass(frozen=True)
+class _Topology:
+    """What one look at the mesh's edges found (see _topology)."""
+
+    body: np.ndarray  # (F,) body label per face
+    closed: np.ndarray  # (B,) bool
+    volume: np.ndarray  # (B,) signed volume
+    boundary_edges: int  # edges of one face only: the rims of holes and of open scans
+    boundary_loops: int  # connected rims (each hole, each open border)
+    nonmanifold_edges: int  # edges of three faces or more
+    misoriented_edges: int  # edges of two faces that run the same way (inconsistent winding)
+
+
+def _topology(vertices: np.ndarray, faces: np.ndarray, ids: np.ndarray | None) -> _Topology:
+    """Bodies, closedness and edge counts in one sort of the undirected edges. A body is a set of
+    faces connected through shared edges; it is closed when every edge of its faces is shared by
+    exactly two faces running opposite ways (watertight, consistently wound, manifold). `ids` (a
+    vertex id per vertex, _merged_ids) merges coincident vertices first (a triangle soup, as STL
+    stores it); None takes the faces as indexed. Memory: a few arrays of 3 x faces integers."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     n_f = len(faces)
-    idx = _merged_ids(vertices)[faces] if merge else faces
+    idx = ids[faces] if ids is not None else faces
     n_v = np.int64(idx.max()) + 1
     a, b = idx.ravel(), np.roll(idx, -1, axis=1).ravel()  # directed edges v0v1, v1v2, v2v0
-    face_of = np.repeat(np.arange(n_f), 3)
-    # Undirected edges shared by exactly two faces join those faces into one body.
+    del idx
+    forward = a < b
     und = np.minimum(a, b) * n_v + np.maximum(a, b)
+    del a, b
     order = np.argsort(und, kind="stable")
     su = und[order]
-    start = np.flatnonzero(np.r_[True, su[1:] != su[:-1]])
+    del und
+    same = su[1:] == su[:-1]
+    start = np.flatnonzero(np.r_[True, ~same])
     size = np.diff(np.r_[start, len(su)])
-    pair = start[size == 2]
-    f1, f2 = face_of[order[pair]], face_of[order[pair + 1]]
+    n_forward = np.add.reduceat(forward[order].astype(np.int32), start)
+    del forward
+    # Faces sharing an edge are one body (chained through every face of a non-manifold edge: such a
+    # body is not closed, so flipping, which only touches closed bodies, is the same either way).
+    pair = np.flatnonzero(same)
+    del same
+    f1, f2 = order[pair] // 3, order[pair + 1] // 3
     graph = coo_matrix((np.ones(len(f1), dtype=np.int8), (f1, f2)), shape=(n_f, n_f))
+    del f1, f2, pair
     n_bodies, body = connected_components(graph, directed=False)
-    # Closed: each directed edge once, and its reverse once.
-    del order, su, und, start, size, pair, f1, f2, graph, face_of
-    key, rev = a * n_v + b, b * n_v + a
-    del a, b
-    sk = np.sort(key)
-    first = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
-    uniq, counts = sk[first], np.diff(np.r_[first, len(sk)])
-    del sk, first
-
-    def count_of(k: np.ndarray) -> np.ndarray:
-        i = np.minimum(np.searchsorted(uniq, k), len(uniq) - 1)
-        return np.where(uniq[i] == k, counts[i], 0)
-
-    bad_face = ((count_of(key) != 1) | (count_of(rev) != 1)).reshape(-1, 3).any(axis=1)
+    del graph
+    good = (size == 2) & (n_forward == 1)
+    bad_edge = np.empty(3 * n_f, dtype=bool)
+    bad_edge[order] = np.repeat(~good, size)
+    del order
+    bad_face = bad_edge.reshape(-1, 3).any(axis=1)
+    del bad_edge
     closed = np.bincount(body, weights=bad_face, minlength=n_bodies) == 0
+    rim = su[start[size == 1]]
+    loops = 0
+    if len(rim):  # rims: components of the graph of boundary edges over their vertices
+        lo, hi = rim // n_v, rim % n_v
+        verts, inverse = np.unique(np.r_[lo, hi], return_inverse=True)
+        rims = coo_matrix(
+            (np.ones(len(rim), dtype=np.int8), (inverse[: len(rim)], inverse[len(rim) :])),
+            shape=(len(verts), len(verts)),
+        )
+        loops = int(connected_components(rims, directed=False)[0])
     centre = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))  # centred: better precision
     t0, t1, t2 = (vertices[faces[:, k]] - centre for k in range(3))
     signed = np.einsum("ij,ij->i", t0, np.cross(t1, t2)) / 6.0
-    return body, closed, np.bincount(body, weights=signed, minlength=n_bodies)
+    del t0, t1, t2
+    return _Topology(
+        body=body,
+        closed=closed,
+        volume=np.bincount(body, weights=signed, minlength=n_bodies),
+        boundary_edges=int(len(rim)),
+        boundary_loops=loops,
+        nonmanifold_edges=int((size > 2).sum()),
+        misoriented_edges=int(((size == 2) & (n_forward != 1)).sum()),
+    )
+
+
+def _bodies(
+    vertices: np.ndarray, faces: np.ndarray, merge: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(body label per face, closed per body, signed volume per body): see _topology."""
+    t = _topology(vertices, faces, _merged_ids(vertices) if merge else None)
+    return t.body, t.closed, t.volume
 
 
 def _passes(vertices: np.ndarray, faces: np.ndarray) -> tuple[bool, ...]:
@@ -130,24 +170,84 @@ def orient_outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     normals pointing in) reversed, and how many bodies were flipped. Without this, points inside such
     a body count as outside it (free space), and its inner side is what the cameras are said to see.
     Open bodies have no inside and are left as they are."""
-    faces, flipped, _ = _orient(vertices, faces)
+    faces, flipped, _, _ = _orient(vertices, faces)
     return faces, flipped
 
 
-def _orient(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int, bool]:
-    """orient_outward, plus closed_outward of the result (found on the way)."""
+def _orient(
+    vertices: np.ndarray, faces: np.ndarray, ids: np.ndarray | None = None
+) -> tuple[np.ndarray, int, bool, _Topology]:
+    """orient_outward, plus closed_outward of the result (found on the way) and the topology of the
+    last pass (merged unless every body was closed as indexed). `ids`: _merged_ids, if known."""
     faces = faces.copy()
     flipped = 0
+    topo = None
     for merge in _passes(vertices, faces):
-        body, closed, volume = _bodies(vertices, faces, merge)
-        flip = closed & (volume < 0)
+        if merge and ids is None:
+            ids = _merged_ids(vertices)
+        topo = _topology(vertices, faces, ids if merge else None)
+        flip = topo.closed & (topo.volume < 0)
         if flip.any():
-            rows = flip[body]
+            rows = flip[topo.body]
             faces[rows] = faces[rows][:, ::-1]
             flipped += int(flip.sum())
-        if closed.all():  # every body settled: merging vertices would find nothing new
-            return faces, flipped, bool((np.where(flip, -volume, volume) > 0).all())
-    return faces, flipped, False
+        if topo.closed.all():  # every body settled: merging vertices would find nothing new
+            return faces, flipped, bool((np.where(flip, -topo.volume, topo.volume) > 0).all()), topo
+    assert topo is not None
+    return faces, flipped, False, topo
+
+
+def duplicate_faces(faces: np.ndarray, ids: np.ndarray) -> int:
+    """How many faces have the same three corners (vertex `ids`, any order) as a lower-indexed one."""
+    key = np.sort(ids[faces], axis=1)
+    n = np.int64(ids.max()) + 1
+    packed = np.column_stack((key[:, 0] * n + key[:, 1], key[:, 2]))  # n**2 < 2**63 for n < 3e9
+    del key
+    order = np.lexsort(packed.T[::-1])
+    sp = packed[order]
+    return int(np.all(sp[1:] == sp[:-1], axis=1).sum())
+
+
+# The counts loading reports (Structure.counts), in the order `mocpp info --structure` prints them.
+COUNT_LABELS = {
+    "zero_area_faces": "zero-area faces (dropped)",
+    "unreferenced_vertices": "unreferenced vertices (dropped)",
+    "flipped_bodies": "inside-out closed bodies (flipped)",
+    "duplicate_faces": "duplicate faces (kept; the lowest index is the one seen)",
+    "coincident_vertices": "coincident vertices (welded for the checks, kept in the mesh)",
+    "pieces": "loose pieces (bodies)",
+    "open_boundary_edges": "open boundary edges",
+    "open_boundaries": "open boundaries (holes and open rims)",
+    "nonmanifold_edges": "non-manifold edges (three faces or more)",
+    "misoriented_edges": "inconsistently wound edges",
+}
+FIXED = ("zero_area_faces", "unreferenced_vertices", "flipped_bodies")
+
+
+def counts_line(counts: dict[str, int], label: str) -> str | None:
+    """The one warning line for what loading fixed (with the rest it found), or None if it fixed
+    nothing."""
+    if not any(counts.get(k) for k in FIXED):
+        return None
+    fixed = {
+        "zero_area_faces": ("dropped", "zero-area face", "zero-area faces"),
+        "unreferenced_vertices": ("dropped", "unreferenced vertex", "unreferenced vertices"),
+        "flipped_bodies": ("flipped", "inside-out closed body", "inside-out closed bodies"),
+    }
+    said = []
+    for k in FIXED:
+        if counts.get(k):
+            verb, one, many = fixed[k]
+            said.append(f"{verb} {counts[k]} {one if counts[k] == 1 else many}")
+    found = [
+        f"{counts[k]} {COUNT_LABELS[k].split(' (')[0]}"
+        for k in ("duplicate_faces", "open_boundary_edges", "open_boundaries", "nonmanifold_edges")
+        if counts.get(k)
+    ]
+    if counts.get("pieces", 0) > 1:
+        found.insert(0, f"{counts['pieces']} loose pieces")
+    tail = f" (also found: {', '.join(found)})" if found else ""
+    return f"warning: {label}: {'; '.join(said)}{tail}; `mocpp info --structure` lists every count"
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,7 +256,8 @@ class Structure:
 
     `units` and `up_axis` say how the file was read (scaled from `units` to metres, rotated so that
     its `up_axis` is +z); `sha256` stays the hash of the file's bytes. `notes` are the one-line
-    messages about what loading found and did (flipped bodies, a size that looks like mm)."""
+    messages about what loading found and did (flipped bodies, a size that looks like mm); `counts`
+    what it found and fixed (COUNT_LABELS: zero-area and duplicate faces, loose pieces, holes...)."""
 
     name: str
     vertices: np.ndarray  # (V, 3) float64
@@ -168,6 +269,7 @@ class Structure:
     up_axis: str = "z"
     flipped_bodies: int = 0
     notes: tuple[str, ...] = ()
+    counts: dict[str, int] = field(default_factory=dict)
 
     @cached_property
     def mesh(self) -> trimesh.Trimesh:
@@ -396,29 +498,42 @@ def structure_from_bytes(
         raise MocppError(f"{filename}: every triangle has zero area")
     used = np.zeros(len(vertices), dtype=bool)
     used[faces.ravel()] = True
-    if not used.all():  # unused vertices would stretch the bounding box (and the grid)
+    unreferenced = int(len(used) - used.sum())
+    if unreferenced:  # unused vertices would stretch the bounding box (and the grid)
         remap = np.cumsum(used) - 1
         vertices, faces = vertices[used], remap[faces]
+        del remap
+    del used
     check_scale(vertices, filename)
-    faces, flipped, outward = _orient(vertices, faces)
+    ids = _merged_ids(vertices)
+    faces, flipped, outward, topo = _orient(vertices, faces, ids)
+    counts = {
+        "zero_area_faces": int((~keep).sum()),
+        "unreferenced_vertices": unreferenced,
+        "flipped_bodies": flipped,
+        "duplicate_faces": duplicate_faces(faces, ids),
+        "coincident_vertices": int(len(vertices) - (ids.max() + 1)),
+        "pieces": int(len(topo.closed)),
+        "open_boundary_edges": topo.boundary_edges,
+        "open_boundaries": topo.boundary_loops,
+        "nonmanifold_edges": topo.nonmanifold_edges,
+        "misoriented_edges": topo.misoriented_edges,
+    }
+    del ids, topo
     s = Structure(
         name=name or Path(filename).stem,
         vertices=vertices,
         faces=faces,
         sha256=hashlib.sha256(data).hexdigest(),
-        dropped_degenerate=int((~keep).sum()),
+        dropped_degenerate=counts["zero_area_faces"],
         source=source or filename,
         units=units,
         up_axis=up_axis,
         flipped_bodies=flipped,
+        counts=counts,
     )
     s.__dict__["closed_outward"] = outward  # the cached property, already known
-    notes = []
-    if flipped:
-        notes.append(f"flipped {flipped} inside-out closed bod{'y' if flipped == 1 else 'ies'} of {filename}")
-    scale = _scale_note(s, filename)
-    if scale:
-        notes.append(scale)
+    notes = [line for line in (counts_line(counts, filename), _scale_note(s, filename)) if line]
     if not notes:
         return s
     out = dataclasses.replace(s, notes=tuple(notes))
