@@ -166,10 +166,16 @@ class InspectionProblem:
     def collision_penalty(self) -> float:
         return self.settings.collision_factor * self.structure.longest_side
 
-    @property
+    @cached_property
     def face_areas(self) -> np.ndarray:
-        """Areas of the triangles coverage is computed on (the proxy's when there is one)."""
-        return (self.proxy if self.proxy is not None else self.structure).face_areas
+        """Area of each triangle coverage is computed on: the structure's, or with a proxy the full
+        mesh's area each proxy triangle stands for (geometry/proxy.area_weights), so coverage scores
+        on the proxy are fractions of the full mesh's area, spread as on the full mesh."""
+        if self.proxy is None:
+            return self.structure.face_areas
+        from mocpp_app.geometry.proxy import area_weights
+
+        return area_weights(self.structure, self.proxy)
 
     # -- the proxy path (geometry/proxy.py): plan on a decimated mesh, score on the full one ----------
     def full(self) -> InspectionProblem:

@@ -137,3 +137,30 @@ def test_proxy_rescoring_equals_evaluate_on_the_full_mesh(sphere):
         assert [r.coverage_score for r in result.plans] == [full.evaluate(p).coverage_score for p in plans]
         assert result.extra["proxy"]["worst_plan"] == report["worst_plan"]
         assert full.score_on_full(plans)[1] == {}  # no proxy: nothing to report
+
+
+def test_proxy_scores_are_fractions_of_the_full_mesh_area():
+    """On the proxy, each triangle weighs the full-mesh area nearest it: the total is the full mesh's
+    area, and a region's weight follows the full mesh's area there, not the proxy's (a noisy patch
+    has more area than the smooth proxy that replaces it)."""
+    from conftest import plane_mesh
+
+    from mocpp_app.geometry.proxy import area_weights
+
+    smooth = plane_mesh(0.0, 10.0, 40)
+    rough = plane_mesh(0.0, 10.0, 40, centre=(12.0, 0.0))
+    rng = np.random.default_rng(0)
+    rough.vertices[:, 0] += 0.08 * rng.standard_normal(len(rough.vertices))  # crumpled: more area
+    s = mesh_structure(trimesh.util.concatenate([smooth, rough]))
+    proxy = decimate(s, 400)
+    w = area_weights(s, proxy)
+    assert w.shape == (proxy.triangles,) and w.min() >= 0
+    assert w.sum() == pytest.approx(s.area, rel=1e-9)
+    half = len(smooth.faces)
+    rough_full = s.face_areas[half:].sum()
+    on_rough = proxy.vertices[proxy.faces].mean(axis=1)[:, 1] > 6.0
+    assert w[on_rough].sum() == pytest.approx(rough_full, rel=0.02)
+    assert proxy.face_areas[on_rough].sum() < 0.95 * rough_full  # what unweighted scores would use
+    with InspectionProblem(s, ModelSettings(resolution=32), proxy=proxy) as problem:
+        assert np.array_equal(problem.face_areas, w)
+        assert problem.evaluate([0, 1]).total_area == pytest.approx(s.area, rel=1e-9)

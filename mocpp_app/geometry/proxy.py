@@ -23,6 +23,7 @@ from mocpp_app.geometry.structure import Structure
 DEFAULT_BUDGET = 200_000
 DEFAULT_TARGET = 100_000
 MIN_TARGET = 100
+WEIGHT_PIECES = 2_000_000  # pieces of the proxy that find each full-mesh triangle's proxy triangle
 
 
 def proxy_target(triangles: int, decimate: int | None = None, no_decimate: bool = False) -> int | None:
@@ -73,7 +74,35 @@ def decimate(structure: Structure, target: int) -> Structure:
         faces=remap[faces],
         dropped_degenerate=0,
         notes=(),
+        counts={},
     )
+
+
+def area_weights(structure: Structure, proxy: Structure) -> np.ndarray:
+    """(proxy triangles,) the full mesh's area each proxy triangle stands for: every full-mesh
+    triangle gives its area to the nearest proxy triangle (found through the proxy cut into small
+    pieces, geometry/distance.py: a piece centroid's triangle, not a large triangle's centroid that
+    may sit far from where it is). Coverage on the proxy weighted by these is a fraction of the
+    full mesh's area, spread as the full mesh spreads it (a noisy scan's small triangles have more
+    area than the smooth proxy that replaces them)."""
+    from scipy.spatial import cKDTree
+
+    from mocpp_app.geometry.distance import _centroids_within
+
+    if proxy is structure:
+        return structure.face_areas
+    pieces = int(min(WEIGHT_PIECES, 16 * proxy.triangles))
+    centroids, parent, _, _ = _centroids_within(proxy.vertices[proxy.faces], 1e-9, pieces)
+    tree = cKDTree(centroids)
+    del centroids
+    weights = np.zeros(proxy.triangles)
+    v, step = structure.vertices, 1 << 20  # bounded temporaries on any mesh size
+    for s in range(0, structure.triangles, step):
+        f = structure.faces[s : s + step]
+        _, nearest = tree.query((v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0)
+        area = structure.face_areas[s : s + step]
+        weights += np.bincount(parent[nearest], weights=area, minlength=proxy.triangles)
+    return weights
 
 
 def planning_proxy(structure: Structure, decimate_to: int | None = None, no_decimate: bool = False):

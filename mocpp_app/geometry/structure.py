@@ -443,6 +443,18 @@ def load_structure(
     return s
 
 
+def _single_mesh(scene: trimesh.Scene) -> Any:
+    """The scene as one mesh: its only mesh itself when it has one, untransformed (a PLY, STL, OBJ
+    of one part: no copy; Scene.to_mesh copies every array twice), else the parts merged."""
+    nodes = scene.graph.nodes_geometry
+    if len(nodes) == 1:
+        transform, name = scene.graph[nodes[0]]
+        mesh = scene.geometry.get(name)
+        if isinstance(mesh, trimesh.Trimesh) and np.array_equal(transform, np.eye(4)):
+            return mesh
+    return scene.to_mesh()
+
+
 def structure_from_bytes(
     data: bytes,
     filename: str,
@@ -466,7 +478,7 @@ def structure_from_bytes(
     if len(data) > max_bytes:
         raise MocppError(f"{filename}: {len(data)} bytes is over the {max_bytes} byte limit")
     try:
-        loaded = trimesh.load(io.BytesIO(data), file_type=suffix[1:], force="mesh", process=False)
+        loaded = _single_mesh(trimesh.load_scene(io.BytesIO(data), file_type=suffix[1:], process=False))
     except Exception as exc:  # trimesh raises many types for malformed files
         msg = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
         raise MocppError(f"{filename}: unreadable mesh ({msg})") from None
