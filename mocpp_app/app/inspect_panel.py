@@ -38,6 +38,7 @@ class InspectPanel:
         self._shown_text = ""
         self._select_lock = threading.Lock()
         self.last_selection_ms: float | None = None
+        self.drawn_seq = 0  # the selection whose plan, flight and colouring are all set up (tests)
         self.step_slider = gui.add_slider("front plan", min=0, max=1, step=1, initial_value=0)
         self.step_slider.on_update(self._on_slider)
         steps = gui.add_button_group("step", ["◀ lower energy", "higher energy ▶"])
@@ -188,6 +189,7 @@ class InspectPanel:
             self.export_plan_btn.disabled = False
             self.refine_btn.disabled = self.state.runs[sel.run_key].active
             self.bench.mission.on_selection(sel.run_key)
+            self.drawn_seq = sel.seq
             self.state._bump()
 
     # -- flying it, what the cameras see, colour by best GSD ---------------------------------------------

@@ -36,6 +36,7 @@ class Playback:
         self._gen = 0
         self._thread: threading.Thread | None = None
         self.steps = 0  # vehicle moves made by the play thread (tests read it)
+        self.play_seconds = PLAY_SECONDS
         self.play_btn = gui.add_button(
             "Play",
             icon=viser.Icon.PLAYER_PLAY,
@@ -120,16 +121,21 @@ class Playback:
         else:
             self.play()
 
-    def _on_scrub(self, event: object) -> None:
-        if getattr(event, "client", None) is None:
-            return  # moved by the play thread
+    def seek(self, index: int) -> None:
+        """Put the vehicle at snapshot `index` (what dragging the slider does; playing goes on from there)."""
         with self._lock:
             track = self._track
             if track is None:
                 return
-            i = int(np.clip(int(self.scrub.value), 0, len(track) - 1))
+            i = int(np.clip(int(index), 0, len(track) - 1))
             self._s = float(track.arc[i])
-        self._move(self._s, announce=True, index=i)
+            self._index = -1  # announce it even when it is the current one
+        self._move(float(track.arc[i]), announce=True, index=i)
+
+    def _on_scrub(self, event: object) -> None:
+        if getattr(event, "client", None) is None:
+            return  # moved by the play thread
+        self.seek(int(self.scrub.value))
 
     # -- the flight ---------------------------------------------------------------------------------------
     def _run(self, gen: int) -> None:
@@ -141,7 +147,7 @@ class Playback:
                 track = self._track
                 if gen != self._gen or track is None:
                     return
-                speed = max(track.length / PLAY_SECONDS, 1e-6)
+                speed = max(track.length / self.play_seconds, 1e-6)
                 self._s = min(self._s + speed * (now - last), track.length)
                 s, done = self._s, self._s >= track.length - 1e-9
             last = now
@@ -174,7 +180,7 @@ class Playback:
             self.md.content = (
                 f"snapshot {i + 1} of {len(track)} · edge {int(track.edge[i]) + 1} · "
                 f"{float(track.arc[i]):.1f} of {track.length:.1f} m flown · "
-                f"plays at {track.length / PLAY_SECONDS:.2f} m/s"
+                f"plays at {track.length / self.play_seconds:.2f} m/s"
             )
             self.md.visible = True
             if announce:

@@ -1,0 +1,215 @@
+"""Flying a plan and seeing what its cameras see, in a real browser (Chromium, software WebGL) on the
+real workbench (sphere, 64 px cameras), issue 16 and the workbench part of issue 23.
+
+One server and one page for the module; the tests run in order: a circling run gives a front; the
+step button picks a plan; Play moves the vehicle along it (its position changes, the snapshot
+text advances, Pause stops it); the camera images appear in the panel with real content; a new
+plan stops the flight; colour by best GSD recolours the mesh and says its scale in mm/px; the
+screenshots show the camera view and the reachable overlay at 1400x900 and 1280x720.
+
+The two benchmark lines issue 16 asks for (click on the front -> plan drawn, Start -> first front
+update) are printed by tests/test_browser.py.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from conftest import start_workbench, wait
+from test_browser import CHROMIUM, FLAGS, SHOTS, canvas_pixels, dismiss_notifications
+
+pytestmark = pytest.mark.browser
+
+# Every visible <img> of the page drawn into a canvas: [width, height, std of its grey levels].
+IMAGE_STATS = """() => Array.from(document.querySelectorAll('img'))
+  .filter(i => i.complete && i.naturalWidth >= 64 && i.getBoundingClientRect().width > 0)
+  .map(img => {
+    const c = document.createElement('canvas');
+    c.width = img.naturalWidth; c.height = img.naturalHeight;
+    const x = c.getContext('2d');
+    x.drawImage(img, 0, 0);
+    const d = x.getImageData(0, 0, c.width, c.height).data;
+    let s = 0, s2 = 0, n = 0;
+    for (let i = 0; i < d.length; i += 4) {
+      const g = (d[i] + d[i + 1] + d[i + 2]) / 3; s += g; s2 += g * g; n += 1;
+    }
+    const m = s / n;
+    return [c.width, c.height, Math.sqrt(Math.max(0, s2 / n - m * m))];
+  })"""
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    t0 = time.perf_counter()
+    if CHROMIUM is None:
+        pytest.skip("Debian chromium is not installed (apt-get install chromium)")
+    wb = start_workbench(tmp_path_factory.mktemp("sessions"))
+    entry = wb.state.start_run("circling", {}, seed=0)
+    wait(lambda: not entry.active, timeout=120)
+    assert entry.status == "finished", entry.error
+    print(f"\nworkbench and circling run ready in {time.perf_counter() - t0:.1f} s")
+    yield wb
+    wb.stop()
+
+
+@pytest.fixture(scope="module")
+def page(bench, tmp_path_factory):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        ctx = pw.chromium.launch_persistent_context(
+            user_data_dir=str(tmp_path_factory.mktemp("chromium")),
+            executable_path=CHROMIUM,
+            headless=True,
+            args=FLAGS,
+            viewport={"width": 1400, "height": 900},
+        )
+        pg = ctx.new_page()
+        pg.set_default_timeout(60000)
+        pg.goto(bench.url())
+        pg.wait_for_selector("canvas")
+        pg.get_by_text("waypoints", exact=False).first.wait_for()
+        time.sleep(1.0)  # let the software renderer draw the mesh
+        yield pg
+        ctx.close()
+
+
+def shown_seq(bench) -> int:
+    sel = bench.state.selection
+    return sel.seq if sel is not None and bench.inspect_panel.drawn_seq == sel.seq else -1
+
+
+def step_to_next_plan(page, bench) -> None:
+    before = shown_seq(bench)
+    t0 = time.perf_counter()
+    page.get_by_role("button", name="higher energy ▶").click(force=True)
+    t1 = time.perf_counter()
+    wait(lambda: shown_seq(bench) > before, timeout=30)
+    print(f"\nstep click {t1 - t0:.1f} s, plan drawn {time.perf_counter() - t1:.1f} s after")
+
+
+def test_play_moves_the_vehicle_with_its_cameras(page, bench):
+    t_step = time.perf_counter()
+    step_to_next_plan(page, bench)
+    print(f"\nstep -> plan shown in {time.perf_counter() - t_step:.1f} s")
+    ip = bench.inspect_panel
+    track = ip.track
+    assert track is not None and len(track) >= 3
+    # the slider's positions are the engine's snapshot poses of the shown plan
+    cams = bench.state.problem.settings.cameras()
+    assert len(track.cameras) == len(cams) and ip.playback.scrub.max == len(track) - 1
+    wait(lambda: bench.scene.vehicle_position is not None, timeout=10)
+    start = bench.scene.vehicle_position.copy()
+    assert np.allclose(start, track.eyes[0])
+    assert len(bench.scene._frusta) == len(cams) and all(h.visible for h in bench.scene._frusta)
+    page.get_by_text("snapshot 1 of", exact=False).first.wait_for()
+    ip.playback.play_seconds = 60.0  # a slow flight: a loaded machine's page still pauses it mid-way
+    t0 = time.perf_counter()
+    page.get_by_role("button", name="Play", exact=True).click(force=True)
+    wait(lambda: ip.playback.index >= 2, timeout=30)
+    moved = float(np.linalg.norm(bench.scene.vehicle_position - start))
+    flown = float(track.arc[ip.playback.index])
+    elapsed = time.perf_counter() - t0
+    assert moved > 0.5 and flown > 0
+    page.wait_for_function(  # the page follows: its snapshot line has moved on from the first one
+        "() => /snapshot ([2-9]|\\d\\d+) of/.test(document.body.innerText)", timeout=20000
+    )
+    # steady speed: the distance flown grows with time at about length / play_seconds
+    speed = track.length / ip.playback.play_seconds
+    assert flown <= speed * (time.perf_counter() - t0 + 0.5) + 1e-6
+    page.get_by_role("button", name="Pause", exact=True).click(force=True)
+    wait(lambda: not ip.playback.playing, timeout=30)
+    assert ip.playback.index < len(track) - 1, "paused mid-way"
+    ip.playback.play_seconds = 20.0
+    here = bench.scene.vehicle_position.copy()
+    time.sleep(0.6)
+    assert np.allclose(bench.scene.vehicle_position, here), "paused: the vehicle stays"
+    print(f"\nplayback: {moved:.1f} m from the start after {elapsed:.1f} s ({speed:.2f} m/s planned)")
+
+
+def test_camera_images_appear_in_the_panel(page, bench):
+    ip = bench.inspect_panel
+    wait(lambda: ip.camera.rendered >= 1, timeout=20)
+    page.get_by_text("what the cameras see", exact=False).first.scroll_into_view_if_needed()
+    page.wait_for_function(f"({IMAGE_STATS})().length >= 1", timeout=20000)
+    stats = page.evaluate(IMAGE_STATS)
+    assert len(stats) >= 1, stats
+    # side by side: shaded and coloured, each at most 256 px, with the structure in view
+    assert all(w > h for w, h, _ in stats) and max(h for _, h, _ in stats) <= 256
+    assert max(s for _, _, s in stats) > 10, f"uniform camera images: {stats}"
+    print(f"\ncamera images: {stats}; last render {ip.camera.last_ms:.0f} ms")
+
+
+def test_a_new_plan_stops_the_flight(page, bench):
+    ip = bench.inspect_panel
+    page.get_by_role("button", name="Play", exact=True).click(force=True)
+    wait(lambda: ip.playback.playing and ip.playback.index >= 1, timeout=30)
+    step_to_next_plan(page, bench)
+    wait(lambda: not ip.playback.playing, timeout=10)
+    assert ip.playback.index == 0
+    assert np.allclose(bench.scene.vehicle_position, ip.track.eyes[0])
+    page.get_by_role("button", name="Play", exact=True).wait_for()
+
+
+def test_colour_by_best_gsd_recolours_the_mesh(page, bench):
+    ip = bench.inspect_panel
+    dismiss_notifications(page)
+    time.sleep(0.5)
+    before = canvas_pixels(page)
+    label = page.get_by_text("colour by", exact=True).first
+    label.locator("xpath=ancestor::div[.//input][1]//input").first.click(force=True)
+    page.get_by_role("option", name="best GSD").click(force=True)
+    wait(lambda: bench.scene.gsd_shown, timeout=60)
+    page.get_by_text("best GSD (mm/px)", exact=False).first.wait_for()
+    scale = ip._gsd[1]
+    covered = bench.state.selection.covered
+    assert ((scale.index >= 0) == covered).all(), "every covered triangle has a GSD colour, no other"
+    assert scale.bins >= 2 and scale.edges[0] > 0
+    time.sleep(1.5)
+    after = canvas_pixels(page)
+    changed = np.abs(after - before).sum(axis=2) > 30
+    assert changed.mean() > 0.002, "the GSD colours did not change the 3D view"
+    page.wait_for_function(  # the scale's range in mm/px is said in the panel
+        "(t) => document.body.innerText.includes(t)", arg=f"{scale.edges[0]:.3g}–{scale.edges[1]:.3g}"
+    )
+    print(f"\nbest GSD median {scale.median_mm:.1f} mm/px, bins {np.round(scale.edges, 1).tolist()}")
+    label.locator("xpath=ancestor::div[.//input][1]//input").first.click(force=True)
+    page.get_by_role("option", name="covered").click(force=True)
+    wait(lambda: not bench.scene.gsd_shown, timeout=20)
+
+
+def test_screenshots_camera_view_and_reachable_overlay(page, bench):
+    wait(lambda: (bench.state.reachable or {}).get("status") in ("ready", "failed"), timeout=120)
+    assert bench.state.reachable["status"] == "ready"
+    bench.grid_cb.value = False
+    ip = bench.inspect_panel
+    from mocpp_app.coverage.camera_image import CameraImager
+
+    # the snapshot where the cameras see most of the structure makes the clearest picture
+    imager = CameraImager(bench.state.structure.vertices, bench.state.structure.faces)
+    track = ip.track
+    filled = [
+        sum((imager.render(v, max_side=48).ids >= 0).mean() for v in track.views(i))
+        for i in range(len(track))
+    ]
+    n = ip.camera.rendered
+    ip.playback.seek(int(np.argmax(filled)))
+    wait(lambda: ip.camera.rendered > n, timeout=20)
+    page.get_by_text("not reachable from the grid", exact=False).first.wait_for()
+    dismiss_notifications(page)
+    page.get_by_text("what the cameras see", exact=False).first.scroll_into_view_if_needed()
+    time.sleep(1.5)
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SHOTS / "workbench-camera.png"))
+    page.set_viewport_size({"width": 1280, "height": 720})
+    try:
+        time.sleep(1.5)
+        page.get_by_text("what the cameras see", exact=False).first.scroll_into_view_if_needed()
+        time.sleep(0.5)
+        page.screenshot(path=str(SHOTS / "workbench-camera-1280x720.png"))
+    finally:
+        page.set_viewport_size({"width": 1400, "height": 900})
+    frac = bench.state.reachable["fraction"]
+    print(f"\nreachable from the grid: {100 * frac:.1f} %; screenshots in {SHOTS}")
