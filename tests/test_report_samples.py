@@ -37,7 +37,7 @@ def test_sample_levels_and_medians_figure(tmp_path: Path) -> None:
         b = [(0.3, 9.0)] if i else [(0.21, 60.0)]
         write_json_atomic(tmp_path / "runs/a" / f"{i}.json", run_doc("a", i, a))
         write_json_atomic(tmp_path / "runs/b" / f"{i}.json", run_doc("b", i, b))
-    summary = build_report(tmp_path, compare=["a", "b"], pngs=False)
+    summary = build_report(tmp_path, compare=["a", "b"], pngs=False, markdown_path=tmp_path / "t.md")
     rows = summary["published_samples"]
     expected = [(p, c, e) for p, pts in PUBLISHED_SAMPLES["ssiv"].items() for c, e in pts]
     assert [(r["planner"], r["coverage_score"], r["energy"]) for r in rows] == expected
@@ -51,6 +51,9 @@ def test_sample_levels_and_medians_figure(tmp_path: Path) -> None:
     page = (tmp_path / "report.html").read_text()
     assert "Cheapest plans at the paper's sample coverage levels" in page and 'id="fig-medians"' in page
     assert "paper: seeded MOEA" in page and "a median" in page
+    md = (tmp_path / "t.md").read_text()
+    assert "| seeded MOEA | (0.22, 23.6) | 21 (20; 3) | n/a (60; 1) |" in md
+    assert "| `a` | `b` |" in md  # the pairwise row
 
 
 def test_no_samples_for_an_unknown_structure(tmp_path: Path) -> None:

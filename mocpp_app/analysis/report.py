@@ -670,6 +670,90 @@ def render_html(summary: dict[str, Any], figs: list[tuple[str, str, Any]]) -> st
     return "\n".join(parts)
 
 
+def _md_table(header: list[str], rows: list[list[Any]]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return out + [""]
+
+
+def _g(x: Any, fmt: str = ".4g") -> str:
+    return "n/a" if x is None else format(x, fmt)
+
+
+def render_markdown(summary: dict[str, Any]) -> str:
+    """The report's tables as Markdown, for a docs page that sets them beside the paper's numbers
+    (pasted or included as generated, so no figure there is typed by hand)."""
+    s = summary
+    st = s.get("structure") or {}
+    rp = s["reference_point"]
+    pub = s.get("published") or {}
+    at_pub = pub.get("hv_median_at_published_reference") or {}
+    lines = [
+        f"Structure {st.get('name', '?')} ({st.get('triangles', '?')} triangles); reference point "
+        f"({rp[0]}, {rp[1]}) for every treatment; medians with {int(100 * s['confidence'])} % bootstrap "
+        f"(BCa) CIs; near-complete = cheapest plan with coverage score <= {s['near_complete_score']}.",
+        "",
+    ]
+    rows = []
+    for name, t in s["treatments"].items():
+        lo, hi = t["hv_ci"]
+        nc = t["near_complete_energy_median"]
+        nc_min = t["near_complete_energy_min"]
+        rows.append(
+            [
+                f"`{name}`",
+                t["n_runs"],
+                f"{_g(t['hv_median'])} [{_g(lo)}, {_g(hi)}]",
+                _g(at_pub.get(name)),
+                f"{'none' if nc is None else _g(nc)} ({'-' if nc_min is None else _g(nc_min)}; "
+                f"{t['near_complete_runs']}/{t['n_runs']})",
+                _g(t["front_size_median"], "g"),
+                _g(t["runtime_median"], ".1f"),
+            ]
+        )
+    header = ["treatment", "runs", "HV median [95 % CI]"]
+    header += [f"HV median at the paper's ({PUBLISHED_REF[0]}, {PUBLISHED_REF[1]:g})"]
+    header += ["near-complete energy median (min; runs with one)", "front size", "runtime s"]
+    lines += _md_table(header, rows)
+    if pub:
+        lines += [
+            f"Paper (20 runs, at ({PUBLISHED_REF[0]}, {PUBLISHED_REF[1]:g})): "
+            f"NSGA-II {pub['hv_median_nsga2']}, MOEA/D {pub['hv_median_moead']}.",
+            "",
+        ]
+    pairs = [
+        [
+            f"`{p['a']}`",
+            f"`{p['b']}`",
+            _g(p["p_value"], ".2g"),
+            _g(p["a12"], ".2f"),
+            p["magnitude"],
+            f"{_g(p['median_diff'])} [{_g(p['median_diff_ci'][0])}, {_g(p['median_diff_ci'][1])}]",
+        ]
+        for p in s["pairwise"]
+    ]
+    if pairs:
+        lines += ["Final hypervolume, pairwise (Mann-Whitney U, two-sided; A12 = P(HV_A > HV_B)):", ""]
+        lines += _md_table(["A", "B", "p", "A12", "effect", "median difference [95 % CI]"], pairs)
+    if s.get("published_samples"):
+        names = list(s["treatments"])
+        rows = []
+        for row in s["published_samples"]:
+            cells = [row["planner"], f"({row['coverage_score']}, {row['energy']})"]
+            for n in names:
+                o = row["ours"][n]
+                cells.append("none" if o["runs"] == 0 else f"{_g(o['median'])} ({_g(o['min'])}; {o['runs']})")
+            rows.append(cells)
+        lines += [
+            "Cheapest plan at each of the paper's sample coverage levels (score rounding to at most the "
+            "paper's): median energy over runs (min; runs with one); 'n/a' when fewer than half the runs "
+            "reach it:",
+            "",
+        ]
+        lines += _md_table(["paper's plan", "(coverage score, energy)", *[f"`{n}`" for n in names]], rows)
+    return "\n".join(lines)
+
+
 def _write_pngs(out: Path, figs) -> list[Path]:
     """PNGs beside the report when plotly's image export works here (kaleido), else none."""
     try:
@@ -689,9 +773,14 @@ def _write_pngs(out: Path, figs) -> list[Path]:
 
 
 def build_report(
-    out: str | Path, html_path: str | Path | None = None, compare: list[str] | None = None, pngs: bool = True
+    out: str | Path,
+    html_path: str | Path | None = None,
+    compare: list[str] | None = None,
+    pngs: bool = True,
+    markdown_path: str | Path | None = None,
 ) -> dict[str, Any]:
-    """Write DIR/summary.json and the HTML report (default DIR/report.html); returns the summary."""
+    """Write DIR/summary.json and the HTML report (default DIR/report.html), and the tables as
+    Markdown when `markdown_path` is given; returns the summary."""
     out = Path(out)
     meta, ref, treatments = load(out)
     pair = choose_compare([t.name for t in treatments], compare)
@@ -702,4 +791,6 @@ def build_report(
     summary["figures"] = [str(p) for p in (_write_pngs(out, figs) if pngs else [])]
     write_text_atomic(html_path, render_html(summary, figs))
     write_json_atomic(out / "summary.json", summary)
+    if markdown_path is not None:
+        write_text_atomic(markdown_path, render_markdown(summary))
     return summary

@@ -25,6 +25,7 @@ def register(sub) -> None:
         metavar="A,B",
         help="the two treatments whose EAFs are differenced (default nsga2-seeded,nsga2 when present)",
     )
+    p.add_argument("--markdown", metavar="MD", help="also write the report's tables as Markdown to MD")
     p.add_argument("--no-png", action="store_true", help="skip PNG export even when kaleido is installed")
     p.add_argument("--quiet", action="store_true", help="no progress or notes on stderr")
     p.set_defaults(func=run, out_lock=False)
@@ -38,8 +39,10 @@ def run(args) -> int:
     if not folder.is_dir():
         raise MocppError(f"{show_path(folder)}: no such experiment folder")
     check_output_path(folder / "summary.json", "DIR")  # summary.json is written there, report too
+    if args.markdown:
+        check_output_path(Path(args.markdown), "--markdown")
     compare = split_list(args.compare) if args.compare else None
-    summary = build_report(args.dir, args.out, compare, pngs=not args.no_png)
+    summary = build_report(args.dir, args.out, compare, pngs=not args.no_png, markdown_path=args.markdown)
     if not summary["treatments"]:
         raise MocppError(f"{show_path(folder)}: holds no finished runs to report on")
     width = max(len(n) for n in summary["treatments"])
