@@ -113,3 +113,40 @@ def test_cover_rows_groups_identical_and_drops_implied_rows():
     # triangles 0 and 1: edges {0, 1}; triangle 2: {0, 2}; triangle 3: {2} (implies {0, 2})
     assert n_tri == 4
     assert sorted(tuple(r) for r in rows) == [(0, 1), (2,)]
+
+
+def random_roadmap(seed: int = 5, n: int = 24, k: int = 4, triangles: int = 60) -> TourGraph:
+    """A connected random geometric roadmap whose edges see random triangle sets (hard enough that
+    CBC branches)."""
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(0, 10, size=(n, 3))
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+    pairs = {(i, i + 1) for i in range(n - 1)}
+    for i in range(n):
+        for j in np.argsort(d[i])[1 : k + 1]:
+            pairs.add((min(i, int(j)), max(i, int(j))))
+    edges = np.array(sorted(pairs))
+    cost = d[edges[:, 0], edges[:, 1]] * 0.1 + 0.5
+    vis = [np.unique(rng.integers(0, triangles, size=3)).astype(np.uint32) for _ in edges]
+    return TourGraph(pos, edges, cost, vis, root=0)
+
+
+def test_node_limited_ip_is_deterministic_and_still_a_closed_walk():
+    """With one CBC thread and a node limit the walk depends only on the graph (no wall time
+    involved): two solves give the same counts, and the walk is closed and covers every row."""
+    g = random_roadmap()
+    a = solve_tour(g, time_limit=600, max_nodes=3)
+    b = solve_tour(g, time_limit=600, max_nodes=3)
+    assert not a.time_limited and not b.time_limited
+    assert np.array_equal(a.counts, b.counts) and a.cost == b.cost
+    seq = euler_tour(g.positions, g.edges, a.counts, g.root)
+    assert seq[0] == seq[-1] == g.root
+    rows, _ = cover_rows(g.visible, len(g.edges))
+    assert all(a.counts[r].sum() >= 1 for r in rows)
+    assert a.nodes_limited and not a.optimal  # the limit did bind on this graph
+
+
+def test_a_wall_time_stop_is_flagged():
+    g = random_roadmap(seed=6, n=40, k=5, triangles=150)
+    sol = solve_tour(g, time_limit=0.01)
+    assert sol.time_limited and not sol.optimal

@@ -9,6 +9,10 @@ that are supersets of another row are implied and dropped). Connectivity to the 
 lazily: when the solution splits, every component S without the root gets cuts
 sum_{e in delta(S)} x_e >= x_f for its used edges f (valid because any closed walk through q0 that
 uses f must cross delta(S), and an even-degree subgraph crosses it an even number of times).
+
+Determinism: the same graph gives the same walk on any machine load. CBC runs on one thread and each
+solve is bounded by a node count (`max_nodes`) and the cut loop by a round count; the wall-time limit
+is only a backstop (a solve it stops is marked `time_limited`, and only such a walk may depend on load).
 """
 
 from __future__ import annotations
@@ -56,6 +60,8 @@ class TourSolution:
     status: str
     messages: list[str] = field(default_factory=list)
     cbc_seconds: float = 0.0  # inside CBC (the rest: building the model, cover rows, cuts, repairs)
+    time_limited: bool = False  # the wall-time backstop ended a solve: the walk may depend on load
+    nodes_limited: bool = False  # some solve stopped at max_nodes (deterministic, maybe not optimal)
 
 
 def cover_rows(visible: list[np.ndarray], n_edges: int) -> tuple[list[np.ndarray], int]:
@@ -197,13 +203,16 @@ def solve_tour(
     max_rounds: int = 200,
     gap: float | None = None,
     upfront_cuts: bool = True,
-    threads: int | None = None,
+    threads: int | None = 1,
     options: list[str] | None = None,
+    max_nodes: int | None = None,
 ) -> TourSolution:
     """Minimum-cost closed walk through the root observing every triangle any edge observes.
 
     Cut constraints are added lazily and the model re-solved until the solution is one connected
-    closed walk through the root, or the time limit is spent (then the best repaired walk is kept).
+    closed walk through the root, or `max_rounds` / the time limit is spent (then the best repaired
+    walk is kept). `max_nodes` bounds each CBC solve's branch-and-bound nodes: with one thread
+    (the default) the result then depends only on the graph, as long as `time_limit` is not reached.
     """
     t0 = time.perf_counter()
     n, e_arr, costs = graph.n_vertices, np.asarray(graph.edges, dtype=np.int64), np.asarray(graph.costs)
@@ -246,6 +255,8 @@ def solve_tour(
     cuts = 0
     rounds = 0
     cbc_s = 0.0
+    time_limited = False
+    nodes_limited = False
     if not rows:  # nothing to observe: the empty walk (stay at the root)
         return TourSolution(
             np.zeros(n_e, dtype=np.int64),
@@ -264,6 +275,7 @@ def solve_tour(
         remaining = time_limit - (time.perf_counter() - t0)
         if remaining <= 0.05:
             messages.append("IP time limit reached; kept the best connected walk")
+            time_limited = True
             break
         rounds += 1
         warm = best is not None
@@ -282,10 +294,18 @@ def solve_tour(
                 gapRel=gap,
                 threads=threads,
                 options=options,
+                maxNodes=max_nodes,
             )
         tc = time.perf_counter()
         prob.solve(solver)
-        cbc_s += time.perf_counter() - tc
+        spent = time.perf_counter() - tc
+        cbc_s += spent
+        if prob.sol_status != pulp.LpSolutionOptimal:
+            # CBC stopped early: on the node limit (deterministic) or on the wall time (not)
+            if spent >= max(1, int(np.ceil(remaining))) - 0.05:
+                time_limited = True
+            else:
+                nodes_limited = True
         status = pulp.LpStatus[prob.status]
         if prob.sol_status not in (pulp.LpSolutionOptimal, pulp.LpSolutionIntegerFeasible):
             messages.append(f"CBC found no solution in round {rounds} ({status})")
@@ -349,6 +369,8 @@ def solve_tour(
         status=status if optimal else f"{status} (not proven optimal)",
         messages=messages,
         cbc_seconds=cbc_s,
+        time_limited=time_limited,
+        nodes_limited=nodes_limited,
     )
 
 
