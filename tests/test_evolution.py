@@ -40,13 +40,16 @@ def test_nsga2_same_seed_same_result_and_other_seed_differs(sphere_problem):
     c = Nsga2Planner().solve(sphere_problem, params, 8, Termination())
     assert _signature(a) == _signature(b)
     assert _signature(a) != _signature(c)
-    assert len(a.history) == 7 and a.history[-1].generation == 6
+    evolved = [h for h in a.history if "refined" not in h.message]  # the default refinement adds one
+    assert len(evolved) == 7 and len(a.history) <= 8 and a.history[-1].generation == 6
 
 
 def test_nsga2_counts_real_evaluations_one_batch_per_generation(counted):
     problem, calls = counted
     gens = 8
-    res = Nsga2Planner().solve(problem, {"generations": gens, "pop_size": 20}, 1, Termination())
+    res = Nsga2Planner().solve(
+        problem, {"generations": gens, "pop_size": 20, "refine": False}, 1, Termination()
+    )
     assert res.evaluations == sum(calls)
     assert len(calls) <= gens + 1  # initial population + at most one batch per generation
     assert calls[0] == 20
@@ -61,20 +64,20 @@ def test_seeded_population_starts_from_circling_plans(sphere_problem):
     circling = {tuple(p) for p in circling_plans(sphere_problem)}
     pool = circling | {tuple(p) for p in spiral_plans(sphere_problem)}
     seeded = Nsga2Planner().solve(
-        sphere_problem, {"generations": 0, "pop_size": 40, "p_seeded": 1.0}, 0, Termination()
+        sphere_problem, {"generations": 0, "pop_size": 40, "p_seeded": 1.0, "refine": False}, 0, Termination()
     )
     assert {r.waypoint_ids for r in seeded.plans} <= circling  # the published pool by default
     assert seeded.extra["seeded_initial"] == 40
     with_spirals = Nsga2Planner().solve(
         sphere_problem,
-        {"generations": 0, "pop_size": 40, "p_seeded": 1.0, "seed_spirals": True},
+        {"generations": 0, "pop_size": 40, "p_seeded": 1.0, "seed_spirals": True, "refine": False},
         0,
         Termination(),
     )
     initial = {r.waypoint_ids for r in with_spirals.plans}
     assert initial <= pool and initial - circling
     unseeded = Nsga2Planner().solve(
-        sphere_problem, {"generations": 0, "pop_size": 40, "seeded": False}, 0, Termination()
+        sphere_problem, {"generations": 0, "pop_size": 40, "seeded": False, "refine": False}, 0, Termination()
     )
     assert unseeded.extra["seeded_initial"] == 0
     assert not {r.waypoint_ids for r in unseeded.plans} & pool
@@ -106,7 +109,9 @@ def test_termination_limits_stop_nsga2(sphere_problem):
 
 def test_moead_mates_with_real_neighbours_and_stops_on_real_evaluations(counted):
     problem, calls = counted
-    res = MoeadPlanner().solve(problem, {"evaluations": 120, "pop_size": 20}, 3, Termination())
+    res = MoeadPlanner().solve(
+        problem, {"evaluations": 120, "pop_size": 20, "refine": False}, 3, Termination()
+    )
     assert res.evaluations == sum(calls) == 120  # exactly the budget, counted by us
     assert res.extra["platypus_nfe"] > res.evaluations  # Platypus' own counter overcounts
     assert res.extra["self_matings"] == 0
@@ -171,7 +176,9 @@ def test_runner_writes_valid_session_files_during_and_after_the_run(sphere_probl
 
 def test_operators_published_is_the_papers_operators_whatever_the_other_params_say(sphere_problem):
     base = {"generations": 4, "pop_size": 16}
-    plain = Nsga2Planner().solve(sphere_problem, {**base, "mutation": "reference"}, 3, Termination())
+    plain = Nsga2Planner().solve(
+        sphere_problem, {**base, "mutation": "reference", "refine": False}, 3, Termination()
+    )
     opted = {"mutation": "smooth", "seed_spirals": True, "refine": True, "operators": "published"}
     preset = Nsga2Planner().solve(sphere_problem, {**base, **opted}, 3, Termination())
     assert _signature(preset) == _signature(plain)
@@ -187,25 +194,35 @@ def test_operators_published_is_the_papers_operators_whatever_the_other_params_s
     assert moead.params["mutation"] == "reference" and "refined" not in moead.extra
 
 
-def test_refine_stage_adds_cheaper_copies_of_front_plans_with_no_worse_coverage(sphere_problem):
+def test_refine_stage_replaces_front_plans_by_cheaper_ones_deterministically(sphere_problem):
     from mocpp_app.analysis.hypervolume import hypervolume
 
     base = {"generations": 3, "pop_size": 16}
-    plain = Nsga2Planner().solve(sphere_problem, base, 5, Termination())
-    refined = Nsga2Planner().solve(
-        sphere_problem, {**base, "refine": True, "refine_seconds": 6.0, "refine_plans": 2}, 5, Termination()
-    )
-    n = len(plain.plans)
-    assert _signature(refined)[1] == _signature(plain)[1]  # the evolution itself is unchanged
+    plain = Nsga2Planner().solve(sphere_problem, {**base, "refine": False}, 5, Termination())
+    params = {**base, "refine_evaluations": 40, "refine_plans": 2}
+    refined = Nsga2Planner().solve(sphere_problem, params, 5, Termination())  # refine is the default
+    again = Nsga2Planner().solve(sphere_problem, params, 5, Termination())  # edges now memoised
+    assert refined.params["refine"] is True
+    assert _signature(refined) == _signature(again)  # an evaluation budget: the same result
+    assert _signature(refined)[1][:-1] == _signature(plain)[1]  # the evolution itself is unchanged
     info = refined.extra["refined"]
-    assert 1 <= len(info) <= 2 and len(refined.plans) == n + len(info)
+    assert 1 <= len(info) <= 2 and len(refined.plans) == len(plain.plans)
+    assert sum(i["evaluations"] for i in info) <= 40
     for item in info:
-        new, src = refined.plans[item["plan"]], refined.plans[item["refined_from"]]
-        assert item["refined_from"] < n and new.waypoint_ids is None
+        new, src = refined.plans[item["plan"]], plain.plans[item["refined_from"]]
+        assert new.waypoint_ids is None and src.waypoint_ids is not None
         assert new.coverage_score <= src.coverage_score and new.energy < src.energy
+        assert item["start"] == [round(src.coverage_score, 6), round(src.energy, 6)]
         assert new.collisions == 0
         ev = sphere_problem.evaluate(new.waypoints)
         assert (ev.coverage_score, ev.energy) == pytest.approx((new.coverage_score, new.energy), abs=1e-9)
     ref = (1.01, 121.35)
-    front = lambda r: r.objectives()[r.nondominated()]  # noqa: E731
-    assert hypervolume(front(refined), ref) > hypervolume(front(plain), ref)
+    obj = refined.objectives()
+    front = obj[refined.nondominated()]
+    assert len(front) == len(np.unique(front, axis=0))
+    assert not any(  # the front stays non-dominated
+        np.all(q <= p) and np.any(q < p) for p in front for q in obj
+    )
+    assert hypervolume(front, ref) > hypervolume(plain.objectives()[plain.nondominated()], ref)
+    last = refined.history[-1]  # the history ends at the refined front
+    assert "refined" in last.message and last.hypervolume == pytest.approx(hypervolume(front, ref))

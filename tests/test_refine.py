@@ -56,6 +56,42 @@ def test_candidate_moves_are_valid_paths_and_reorders_are_permutations():
     assert {k for k, _ in rf.candidate_moves(points, ("drop",)).groups} == {"drop"}
 
 
+def test_round_moves_spread_a_corner_over_k_points_inside_it():
+    corner = np.array([[0.0, 0.0, 5.0], [4.0, 0.0, 5.0], [4.0, 4.0, 5.0], [8.0, 4.0, 5.0]])
+    cands = rf.candidate_moves(corner, ("round",))
+    rounds = [idx for kind, idx in cands.groups if kind == "round"]
+    assert {idx.shape[1] - len(corner) + 1 for idx in rounds} == set(rf.ROUND_POINTS)
+    base = rf.path_energy(corner, 0.1, 1.0)
+    for idx in rounds:
+        paths = cands.table[idx]
+        at_first = idx[:, 1] >= len(corner)  # rounding waypoint 1 (the other rows round waypoint 2)
+        for path in paths[at_first]:
+            k = len(path) - len(corner) + 1
+            arc = path[1 : 1 + k]
+            assert arc[0][1] == 0.0 and arc[-1][0] == 4.0  # starts on the incoming, ends on the outgoing edge
+            assert (arc[:, 0] <= 4.0 + 1e-9).all() and (arc[:, 1] >= -1e-9).all()  # inside the corner
+            assert np.allclose(path[1 + k :], corner[2:]) and np.allclose(path[0], corner[0])
+            assert rf.path_energy(path, 0.1, 1.0) < base
+
+
+def test_coverage_view_lost_area_is_what_the_rest_of_the_path_does_not_see(sphere_problem):
+    levels = level_plans(sphere_problem)
+    pts = sphere_problem.grid.points[levels[len(levels) // 2]]
+    ev = sphere_problem.evaluate(pts)
+    areas = sphere_problem.face_areas
+    view = rf.CoverageView(sphere_problem, pts, areas)
+    recs = sphere_problem.edge_records(pts[:-1], pts[1:])
+    n_edges = len(pts) - 1
+    for r0, r1 in [(0, 1), (2, 4), (n_edges - 2, n_edges), (1, n_edges - 1)]:
+        rest = np.zeros(len(areas), dtype=bool)
+        for e, rec in enumerate(recs):
+            if not (r0 <= e < r1) and not rec.collides:
+                rest[rec.visible] = True
+        expected = float(areas[ev.covered & ~rest].sum())
+        assert view.lost_area(r0, r1) == pytest.approx(expected, abs=1e-9)
+    assert view.lost_area(0, n_edges) == pytest.approx(ev.covered_area)
+
+
 def test_detour_is_removed_energy_strictly_lower_coverage_no_worse(sphere_problem, detour):
     plan, spike = detour
     start = sphere_problem.evaluate(plan)

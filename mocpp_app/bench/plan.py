@@ -1,5 +1,6 @@
 """`mocpp bench plan`: one full paper-parameter seeded NSGA-II run, with its cost and quality figures
-(the planner's default operators unless --mutation / --[no-]seed-spirals say otherwise).
+(the planner's default operators, final refinement included, unless --mutation / --[no-]seed-spirals /
+--operators published say otherwise).
 
 Prints wall time, real evaluations, distinct edges computed, edge-cache hit rate, edges per second,
 the final hypervolume and the circling front's hypervolume at the same reference point (and their
@@ -41,6 +42,11 @@ def register(bsub) -> None:
         action=argparse.BooleanOptionalAction,
         help="spiral sweeps in the seed pool (default: the planner's)",
     )
+    p.add_argument(
+        "--operators",
+        choices=("declared", "published"),
+        help="published: the paper's operators exactly, no refinement (default: the planner's)",
+    )
     p.add_argument("--out", help="also write the run file here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_settings_options(p)
@@ -64,7 +70,12 @@ def run(args) -> int:
         t0 = time.perf_counter()
         ref = reference_point(problem)
         t_ref = time.perf_counter() - t0
-        params = {"seeded": args.seeded, "mutation": args.mutation, "seed_spirals": args.seed_spirals}
+        params = {
+            "seeded": args.seeded,
+            "mutation": args.mutation,
+            "seed_spirals": args.seed_spirals,
+            "operators": args.operators,
+        }
         params = {k: v for k, v in params.items() if v is not None}  # the rest: planner defaults
         if args.planner == "nsga2":
             params["generations"] = args.generations
@@ -96,7 +107,7 @@ def run(args) -> int:
         f"workers {problem.visibility.workers}",
         f"planner {args.planner} seeded {args.seeded} seed {args.seed}"
         f" generations {result.extra.get('generations', '-')}"
-        f" mutation {used['mutation']} seed_spirals {used['seed_spirals']}",
+        f" mutation {used['mutation']} seed_spirals {used['seed_spirals']} refine {used.get('refine')}",
         f"wall_s {wall:.1f}",
         cpu_share_line(cpu0, cpu1) + " (steal: time the hypervisor gave to others)",
         f"reference_point_s {t_ref:.2f}",
@@ -113,5 +124,12 @@ def run(args) -> int:
         f"hypervolume_ratio {doc['hypervolume'] / hv_circ if hv_circ else float('nan'):.4f}",
         f"best_energy_coverage_score_le_{NEAR_COMPLETE_SCORE} {best:.2f} (circling {best_circ:.2f})",
     ]
+    refined = result.extra.get("refined") or []
+    if refined:
+        lines.append(
+            f"refined_plans {len(refined)} refine_s {sum(r['elapsed_s'] for r in refined):.1f}"
+            f" refine_evaluations {sum(r['evaluations'] for r in refined)}"
+            f" refine_new_edges {sum(r['new_edges'] for r in refined)}"
+        )
     sys.stdout.write("\n".join(lines) + "\n")
     return 0

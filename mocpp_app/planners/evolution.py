@@ -188,6 +188,30 @@ class EvolutionRun:
         if self.callback is not None:
             self.callback(prog)
 
+    def report_refined(self, generation: int, plans: Sequence[PlanRecord]) -> None:
+        """A last Progress after the refinement: the run's front with the refined plans in it (so the
+        history ends at the hypervolume the run file reports)."""
+        from mocpp_app.indicators import hypervolume
+
+        obj = np.array([r.objectives for r in plans], dtype=float).reshape(-1, 2)
+        keep = np.asarray(moocore.is_nondominated(obj, keep_weakly=False), dtype=bool)
+        front = obj[keep]
+        last = self.history[-1] if self.history else None
+        prog = Progress(
+            generation=generation,
+            evaluations=self.evaluations,
+            elapsed_s=time.monotonic() - self.started,
+            population=last.population if last is not None else front,
+            front=front,
+            hypervolume=hypervolume(front, self.start.reference_point),
+            fraction=1.0,
+            message=f"generation {generation}, front refined",
+            plans=tuple(r for r, k in zip(plans, keep) if k),
+        )
+        self.history.append(prog)
+        if self.callback is not None:
+            self.callback(prog)
+
     def result(
         self,
         planner: str,
@@ -205,6 +229,8 @@ class EvolutionRun:
         refined: list[dict[str, Any]] = []
         if params.get("refine") and not cancelled and not self.stop.cancel.is_set():
             plans, refined = refine_front(self.problem, plans, params, self.stop)
+            if refined:
+                self.report_refined(generation, plans)
         info = {
             "generations": generation,
             "seeded_initial": self.start.n_seeded,
@@ -223,9 +249,12 @@ class EvolutionRun:
 def refine_front(
     problem, plans: list[PlanRecord], params: dict[str, Any], stop: Termination
 ) -> tuple[list[PlanRecord], list[dict[str, Any]]]:
-    """plans plus refined copies of the `refine_plans` front plans with the lowest coverage scores
-    (where evolved plans carry the most detours), `refine_seconds` shared between them; each
-    refined copy is listed with the index of the plan it came from."""
+    """plans with the `refine_plans` front plans of lowest coverage score (where evolved plans carry
+    the most detours) replaced by their refined copies. `refine_evaluations` candidate plans are
+    shared between them in that order (what one leaves unused passes on), so the stage is
+    deterministic; `refine_seconds` caps its wall time. A refined plan has a coverage score no
+    worse and a lower energy than its source, so it dominates it and takes its place; each is
+    listed with its index and the source's scores ("start")."""
     from mocpp_app.planners.refine import refine_plan
 
     obj = np.array([r.objectives for r in plans], dtype=float).reshape(-1, 2)
@@ -233,17 +262,22 @@ def refine_front(
         return plans, []
     front = np.flatnonzero(np.asarray(moocore.is_nondominated(obj), dtype=bool))
     front = front[np.lexsort((obj[front, 1], obj[front, 0]))][: int(params["refine_plans"])]
-    budget = float(params["refine_seconds"])
+    evaluations = int(params.get("refine_evaluations", 160))
+    seconds = float(params["refine_seconds"])
     started = time.monotonic()
     out, info = list(plans), []
     for k, i in enumerate(front):
-        left = (budget - (time.monotonic() - started)) / (len(front) - k)
-        if left <= 0 or stop.cancel.is_set():
+        left_s = seconds - (time.monotonic() - started)
+        share = evaluations // (len(front) - k)
+        if left_s <= 0 or share < 1 or stop.cancel.is_set():
             break
-        res = refine_plan(problem, plans[i].waypoints, max_seconds=left, cancel=stop.cancel)
-        if res.energy < plans[i].energy:
-            out.append(PlanRecord(res.waypoints, None, res.coverage_score, res.energy, res.collisions))
-            info.append({"plan": len(out) - 1, "refined_from": int(i), **res.to_dict()})
+        res = refine_plan(
+            problem, plans[i].waypoints, max_seconds=left_s, max_evaluations=share, cancel=stop.cancel
+        )
+        evaluations -= res.evaluations
+        if res.energy < plans[i].energy and res.coverage_score <= plans[i].coverage_score:
+            out[i] = PlanRecord(res.waypoints, None, res.coverage_score, res.energy, res.collisions)
+            info.append({"plan": int(i), "refined_from": int(i), **res.to_dict()})
     return out, info
 
 

@@ -40,8 +40,15 @@ COMMON_PARAMS = (
     Param("p_seeded", 0.35, "probability an initial individual is a sweep plan", 0.0, 1.0),
     Param("seed_spirals", False, "add the spiral sweeps to the circling ones in the seed pool"),
     Param("energy_cap", True, "plans costing more than the densest circling plan get coverage 1.0"),
-    Param("refine", False, "at the end, refine the most complete front plans (lower energy, same coverage)"),
-    Param("refine_seconds", 15.0, "wall-time budget of the final refinement", 0.0, 3600.0),
+    Param("refine", True, "at the end, refine the most complete front plans (lower energy, same coverage)"),
+    Param(
+        "refine_evaluations",
+        160,
+        "candidate plans the final refinement scores, shared by the refined plans (deterministic)",
+        0,
+        1_000_000,
+    ),
+    Param("refine_seconds", 60.0, "wall-time cap of the final refinement (a safety limit)", 0.0, 3600.0),
     Param("refine_plans", 4, "how many front plans (lowest coverage scores first) to refine", 1, 1000),
     Param(
         "operators",

@@ -3,15 +3,20 @@ what it sees.
 
 Waypoints are positions: the grid is where a search starts, not a cage. Each step generates every
 candidate move of the current path at once (drop a waypoint, shortcut a run of waypoints, move a
-waypoint toward the line through its neighbours, cut a corner with two points, 2-opt reversal and
-Or-opt relocation on the open path), prices them all with the energy model in one vectorised pass
-(`energy.path_energies`), and then scores only the cheapest ones, best first, with the real coverage
-engine at the problem's fidelity (`InspectionProblem.evaluate_many`, whose edge memo makes re-checking
-a known edge free and renders new edges in one batch). The first candidate that is cheaper, has no
-more collisions (a new edge inside the safety buffer collides) and a coverage score no worse than the
-starting plan's is accepted. The search stops at a local optimum, on `max_seconds`, on
-`max_evaluations` or when `cancel` is set. No randomness: the same plan and problem give the same
-result for the same evaluation budget (a time limit cuts the search where the machine got to).
+waypoint toward the line through its neighbours, cut a corner with two points, round a corner with
+3-6 points of a Bezier arc; 2-opt reversal and Or-opt relocation on the open path only when the local
+moves find nothing) and prices them with the energy model in one vectorised pass
+(`energy.path_energies`). The rendering of new edges is what costs, so candidates are ranked without
+it: `CoverageView` gives, from the current path's edge memo, the area only the edges a candidate
+removes see. Candidates that lose nothing come first (by energy saved), then the others by energy
+saved per area they must see again. `batch` of them with stretches apart are scored per call by the
+real coverage engine at the problem's fidelity (`InspectionProblem.evaluate_many`: new edges render
+in one batch, known ones come from the memo), and every one that is cheaper, has no more collisions
+(a new edge inside the safety buffer collides) and a coverage score no worse than the starting plan's
+is combined greedily into the step's move (each combination re-scored; its edges are all known). The
+search stops at a local optimum, on `max_seconds`, on `max_evaluations` or when `cancel` is set. No
+randomness: the same plan and problem give the same result for the same evaluation budget (a time
+limit cuts the search where the machine got to).
 """
 
 from __future__ import annotations
@@ -23,13 +28,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mocpp_app.coverage.cache import edge_key
 from mocpp_app.energy import edge_lengths, path_energies, path_energy
 from mocpp_app.errors import MocppError
 
-MOVE_KINDS = ("drop", "shortcut", "shift", "corner", "two_opt", "or_opt")
+MOVE_KINDS = ("drop", "shortcut", "shift", "corner", "round", "two_opt", "or_opt")
 MAX_SHORTCUT = 4  # waypoints a shortcut may skip
 SHIFT_STEPS = (0.25, 0.5, 0.75, 1.0)  # fractions of the way toward the straightening target
 CORNER_CUTS = (0.2, 0.35, 0.5)  # corner cut points, as fractions of the shorter adjacent edge
+ROUND_POINTS = (3, 4, 5, 6)  # points of a rounded corner
+ROUND_CUTS = (0.35, 0.5, 0.7, 0.9)  # where a rounded corner starts, as fractions of the shorter edge
 TWO_OPT_SPAN = 30  # longest reversed run
 OR_OPT_SEGMENT = 3  # longest relocated run
 OR_OPT_SPAN = 15  # farthest relocation, in positions
@@ -37,6 +45,8 @@ POSITION_DECIMALS = 4  # new waypoints are rounded as run files write them (0.1 
 ENERGY_TOL = 1e-9
 SCORE_TOL = 1e-12
 CHUNK_ELEMENTS = 2_000_000  # (paths x waypoints) priced per path_energies call
+
+Stretch = tuple[int, int, np.ndarray]  # cur[lo:hi] replaced by points
 
 
 @dataclass(frozen=True)
@@ -151,6 +161,27 @@ def candidate_moves(points: np.ndarray, kinds: tuple[str, ...] = MOVE_KINDS) -> 
         idx = np.where(j < o, j, np.where(j == o, ia[:, None], np.where(j == o + 1, ib[:, None], j - 1)))
         groups.append(("corner", idx))
 
+        # round a corner: waypoint i becomes k points of the quadratic Bezier from a to b with the
+        # corner as control point, the turn spread over k steps (what repeated corner cuts approach,
+        # with k + 1 new edges instead of about 3 per cut)
+        if "round" in kinds:
+            dist = short[:, None] * np.asarray(ROUND_CUTS)[None]  # (I, R)
+            a = cur[:, None] + dist[..., None] * (u1 / np.maximum(l1, 1e-12)[:, None])[:, None]
+            b = cur[:, None] + dist[..., None] * (u2 / np.maximum(l2, 1e-12)[:, None])[:, None]
+            owner = np.repeat(i, len(ROUND_CUTS))
+            for k in ROUND_POINTS:
+                t = np.linspace(0.0, 1.0, k)[None, None, :, None]
+                curve = (
+                    (1 - t) ** 2 * a[:, :, None] + 2 * t * (1 - t) * cur[:, None, None] + t**2 * b[:, :, None]
+                )
+                ids = add_points(curve.reshape(-1, 3)).reshape(-1, k)  # (I * S, k)
+                j = np.arange(n - 1 + k)[None]
+                o = owner[:, None]
+                rel = np.clip(j - o, 0, k - 1)
+                inner = np.take_along_axis(ids, rel, axis=1)
+                idx = np.where(j < o, j, np.where(j < o + k, inner, j - k + 1))
+                groups.append(("round", idx))
+
     # shorten an end: the first or last waypoint moved along its edge
     if n >= 2:
         ends = np.array(
@@ -164,7 +195,11 @@ def candidate_moves(points: np.ndarray, kinds: tuple[str, ...] = MOVE_KINDS) -> 
         groups.append(("shift", idx))
 
     # 2-opt on the open path: reverse idx[a:b] (b - a >= 2; a = 0 or b = n reverses an end)
-    pairs = [(a, b) for a in range(n) for b in range(a + 2, min(n, a + TWO_OPT_SPAN) + 1) if b - a < n]
+    pairs = (
+        []
+        if "two_opt" not in kinds
+        else [(a, b) for a in range(n) for b in range(a + 2, min(n, a + TWO_OPT_SPAN) + 1) if b - a < n]
+    )
     if pairs:
         ab = np.asarray(pairs)
         j = np.arange(n)[None]
@@ -172,7 +207,7 @@ def candidate_moves(points: np.ndarray, kinds: tuple[str, ...] = MOVE_KINDS) -> 
         groups.append(("two_opt", np.where((j >= lo) & (j < hi), lo + hi - 1 - j, j)))
 
     # Or-opt: move the run idx[i:i+s] (forward or reversed) to gap p of the remaining path
-    for s in range(1, min(OR_OPT_SEGMENT, n - 1) + 1):
+    for s in range(1, min(OR_OPT_SEGMENT, n - 1) + 1) if "or_opt" in kinds else ():
         combos = [
             (i, p, rev)
             for i in range(n - s + 1)
@@ -217,7 +252,58 @@ def priced(cands: Candidates, w_trans: float, w_rot: float, min_edge: float, bel
     return [kinds[k] for k in order], [paths[k] for k in order], energies[order]
 
 
+# -- the incremental coverage view -------------------------------------------------------------------
+class CoverageView:
+    """What the current path sees, per edge, for ranking candidate moves without rendering: the area a
+    candidate would lose (triangles seen only by the edges it removes) comes from prefix sums over the
+    edges' visibility rows. Only a ranking aid: every candidate is still scored by the real engine."""
+
+    def __init__(self, problem, points: np.ndarray, areas: np.ndarray) -> None:
+        keys = [edge_key(p, q) for p, q in zip(points[:-1], points[1:])]
+        recs = [problem.cache.get(k) for k in keys]
+        if any(r is None for r in recs):  # evicted from the memo: score the path again (recomputes)
+            problem.evaluate(points)
+            recs = [problem.cache.get(k) for k in keys]
+        rows = np.zeros((len(recs) + 1, len(areas)), dtype=np.int32)
+        for e, rec in enumerate(recs):
+            if rec is not None and not rec.collides and len(rec.visible):
+                rows[e + 1, rec.visible] = 1
+        self.prefix = np.cumsum(rows, axis=0, dtype=np.int32)  # (E + 1, F)
+        self.count = self.prefix[-1]
+        self.areas = areas
+        self._lost: dict[tuple[int, int], float] = {}
+
+    def lost_area(self, r0: int, r1: int) -> float:
+        """Area seen only by edges r0..r1-1 (what removing them loses unless new edges see it)."""
+        key = (r0, r1)
+        if key not in self._lost:
+            removed = self.prefix[r1] - self.prefix[r0]
+            lost = (self.count > 0) & (removed == self.count)
+            self._lost[key] = float(self.areas[lost].sum())
+        return self._lost[key]
+
+
 # -- the search --------------------------------------------------------------------------------------
+LOCAL_KINDS = (
+    "drop",
+    "shortcut",
+    "shift",
+    "corner",
+    "round",
+)  # tried first: few candidates, most of the gain
+REORDER_KINDS = ("two_opt", "or_opt")  # many candidates: priced only when the local moves find nothing
+
+
+@dataclass
+class _Candidate:
+    kind: str
+    points: np.ndarray  # the candidate path
+    stretch: Stretch
+    sig: bytes
+    gain: float  # energy saved if it keeps coverage and collides nowhere
+    lost: float  # area only the removed edges see (the new ones must see it again)
+
+
 def refine_plan(
     problem,
     waypoints,
@@ -231,9 +317,13 @@ def refine_plan(
 ) -> RefineResult:
     """Refine one plan (grid IDs or (N, 3) positions) on `problem`; see the module docstring.
 
-    `batch` candidates are scored per engine call (their new edges render together); no new edge is
-    shorter than `min_edge` metres (or than the plan's own shortest edge, if shorter); `kinds` picks
-    the moves tried (MOVE_KINDS)."""
+    Each step ranks the candidates of the local moves (the reorders only when those find nothing):
+    first those whose removed edges see nothing the rest of the path (and the coverage slack) does not
+    cover, by energy saved, then the others by energy saved per triangle area they must see again.
+    `batch` candidates with disjoint stretches are scored per engine call (their new edges render
+    together); every one that passes is combined greedily (each combination re-scored). No new edge
+    is shorter than `min_edge` metres (or than the plan's own shortest edge, if shorter); `kinds`
+    picks the moves tried (MOVE_KINDS)."""
     unknown = set(kinds) - set(MOVE_KINDS)
     if unknown or not kinds:
         raise MocppError(f"refine: moves must be some of {', '.join(MOVE_KINDS)}, got {', '.join(kinds)}")
@@ -246,6 +336,8 @@ def refine_plan(
     if len(points) < 2:
         raise MocppError("refine: a plan needs at least two distinct waypoints")
     s = problem.settings
+    areas = np.asarray(problem.face_areas, dtype=float)
+    total = float(areas.sum())
     misses0 = problem.cache.misses
     first = problem.evaluate(points)
     cur, cur_ev = points, first
@@ -255,6 +347,8 @@ def refine_plan(
     failed: set[bytes] = set()  # candidates (by the stretch they change) that failed
     since_clear = 0  # moves accepted since `failed` was last emptied
     stopped = "converged"
+    local = tuple(k for k in kinds if k in LOCAL_KINDS)
+    tiers = [t for t in (local, tuple(k for k in kinds if k in REORDER_KINDS)) if t]
 
     def limit() -> str | None:
         if cancel is not None and cancel.is_set():
@@ -281,42 +375,69 @@ def refine_plan(
             parts.append(evaluations / max_evaluations)
         return min(1.0, max(parts)) if parts else None
 
+    def ranked(tier: tuple[str, ...]) -> list[_Candidate]:
+        """The tier's cheaper candidates of `cur`, not known to fail, best bet first."""
+        n = len(cur)
+        short = float(edge_lengths(cur).min())
+        cands = candidate_moves(cur, tier)
+        base = path_energy(cur, s.w_trans, s.w_rot)
+        floor = min(min_edge, short) * (1 - 1e-9)
+        labels, paths, energies = priced(cands, s.w_trans, s.w_rot, floor, base - ENERGY_TOL)
+        if not paths:
+            return []
+        view = CoverageView(problem, cur, areas)
+        slack = max(0.0, (cap - cur_ev.coverage_score) * total)
+        out = []
+        for kind, idx, e in zip(labels, paths, energies):
+            pts = cands.table[idx]
+            stretch = _stretch(cur, pts)
+            sig = _signature(cur, stretch)
+            if sig in failed:
+                continue
+            lo, hi, _ = stretch
+            lost = view.lost_area(max(lo - 1, 0), min(hi, n - 1))
+            out.append(_Candidate(kind, pts, stretch, sig, base - float(e), max(0.0, lost - slack)))
+        unit = float(np.median(areas)) if len(areas) else 1.0
+        out.sort(key=lambda c: (c.lost > 0, -c.gain / (1.0 + c.lost / unit)))
+        return out
+
+    def chunk_of(pending: list[_Candidate]) -> list[_Candidate]:
+        """Up to `batch` pending candidates, best first, whose stretches lie apart (taken out)."""
+        taken: list[_Candidate] = []
+        rest: list[_Candidate] = []
+        for c in pending:
+            lo, hi, _ = c.stretch
+            if len(taken) < batch and all(hi + 2 <= d.stretch[0] or d.stretch[1] + 2 <= lo for d in taken):
+                taken.append(c)
+            else:
+                rest.append(c)
+        pending[:] = rest
+        return taken
+
     while True:
         why = limit()
         if why:
             stopped = why
             break
-        short = float(edge_lengths(cur).min())
-        cands = candidate_moves(cur, kinds)
-        base = path_energy(cur, s.w_trans, s.w_rot)
-        floor = min(min_edge, short) * (1 - 1e-9)
-        labels, paths, _ = priced(cands, s.w_trans, s.w_rot, floor, base - ENERGY_TOL)
-        n_better = len(paths)
-        passed: list[tuple[str, tuple[int, int, np.ndarray], object]] = []
-        k = 0
-        while k < n_better and not passed:
-            why = limit()
-            if why:
+        passed: list[tuple[str, Stretch, object]] = []
+        for tier in tiers:
+            pending = ranked(tier)
+            while pending and not passed:
+                why = limit()
+                if why:
+                    break
+                chunk = chunk_of(pending)
+                if max_evaluations is not None:
+                    chunk = chunk[: max(1, max_evaluations - evaluations)]
+                evs = problem.evaluate_many([c.points for c in chunk])
+                evaluations += len(chunk)
+                for c, ev in zip(chunk, evs):
+                    if good(ev):
+                        passed.append((c.kind, c.stretch, ev))
+                    else:
+                        failed.add(c.sig)
+            if passed or limit():
                 break
-            chunk = []
-            while k < n_better and len(chunk) < batch:
-                pts = cands.table[paths[k]]
-                stretch = _stretch(cur, pts)
-                sig = _signature(cur, stretch)
-                if sig not in failed:
-                    chunk.append((labels[k], pts, stretch, sig))
-                k += 1
-            if not chunk:
-                continue
-            if max_evaluations is not None:
-                chunk = chunk[: max(1, max_evaluations - evaluations)]
-            evs = problem.evaluate_many([c[1] for c in chunk])
-            evaluations += len(chunk)
-            for (kind, _, stretch, sig), ev in zip(chunk, evs):
-                if good(ev):
-                    passed.append((kind, stretch, ev))
-                else:
-                    failed.add(sig)
         if not passed:
             why = limit()
             if why is None and failed and since_clear:
@@ -326,18 +447,22 @@ def refine_plan(
             stopped = why or "converged"
             break
         passed.sort(key=lambda c: c[2].energy)
-        chosen = _disjoint(passed)
         kind, stretch, ev = passed[0]
-        step_kinds, new_path = [kind], _apply(cur, [stretch])
-        if len(chosen) > 1:  # moves far apart, each good alone: try them together (their edges are known)
-            both = _apply(cur, [c[1] for c in chosen])
-            both_ev = problem.evaluate(both)
+        chosen = [(kind, stretch)]
+        new_path = _apply(cur, [stretch])
+        for kind2, stretch2, _ in passed[1:]:  # moves far apart, each good alone: add them one by one
+            lo, hi, _ = stretch2
+            if not all(hi + 2 <= d[1][0] or d[1][1] + 2 <= lo for d in chosen):
+                continue
+            both = _apply(cur, [c[1] for c in chosen] + [stretch2])
+            both_ev = problem.evaluate(both)  # every edge is in the memo: no rendering
             evaluations += 1
             if good(both_ev) and both_ev.energy < ev.energy - ENERGY_TOL:
-                step_kinds, new_path, ev = [c[0] for c in chosen], both, both_ev
+                chosen.append((kind2, stretch2))
+                new_path, ev = both, both_ev
         cur, cur_ev = new_path, ev
         since_clear += 1
-        for kind in step_kinds:
+        for kind, _ in chosen:
             moves[kind] += 1
             accepted += 1
         if callback is not None:
@@ -345,7 +470,7 @@ def refine_plan(
             callback(
                 RefineStep(
                     accepted,
-                    "+".join(step_kinds),
+                    "+".join(k for k, _ in chosen),
                     cur_ev.energy,
                     cur_ev.coverage_score,
                     evaluations,
@@ -366,9 +491,6 @@ def refine_plan(
         elapsed_s=time.monotonic() - started,
         stopped=stopped,
     )
-
-
-Stretch = tuple[int, int, np.ndarray]
 
 
 def _stretch(cur: np.ndarray, new: np.ndarray) -> Stretch:
