@@ -114,3 +114,47 @@ def test_the_same_file_read_in_other_units_has_another_cache_key(tmp_path, monke
     settings = ModelSettings(resolution=32, volume_scaling=100)
     paths = {cache_path(InspectionProblem(s, settings, engine="raster")) for s in (in_mm, in_cm)}
     assert len(paths) == 2
+
+
+def box_with_a_tiny_tile():
+    """The 4 m box with one top triangle split around a 3 mm triangle at its centre (joined to the
+    corners by six ring triangles): between the 256 px pixels, visible at full resolution."""
+    box = trimesh.creation.box((4, 4, 4))
+    box.apply_translation((0, 0, 2))
+    box = box.subdivide().subdivide()
+    v, f = np.asarray(box.vertices, float), np.asarray(box.faces)
+    top = np.flatnonzero(np.all(np.abs(v[f][:, :, 2] - 4.0) < 1e-9, axis=1))[5]
+    a, b, c = f[top]
+    g = v[[a, b, c]].mean(axis=0)
+    small = g + 0.002 * (v[[a, b, c]] - g)
+    p, q, r = len(v), len(v) + 1, len(v) + 2
+    ring = [[a, b, q], [a, q, p], [b, c, r], [b, r, q], [c, a, p], [c, p, r], [p, q, r]]
+    faces = np.vstack([np.delete(f, top, axis=0), ring])
+    return mesh_structure(trimesh.Trimesh(np.vstack([v, small]), faces, process=False), "tiny")
+
+
+def test_two_pass_agrees_with_full_resolution_and_finds_the_tiny_triangle(monkeypatch):
+    """The default computation (every frame at 256 px, frames in doubt again at full resolution) sees
+    what every frame at full resolution sees, the 3 mm triangle included; progress reaches its total."""
+    from mocpp_app.coverage.reachable import reachable
+
+    monkeypatch.setenv("MOCPP_CACHE_DIR", "off")
+    problem = InspectionProblem(
+        box_with_a_tiny_tile(), ModelSettings(resolution=1024, volume_scaling=100), engine="raster"
+    )
+    try:
+        calls = []
+        fast = reachable(problem, headings=2, progress=lambda d, n: calls.append((d, n)))
+        exact = reachable(problem, headings=2, exact=True)
+        tiny = int(np.argmin(problem.face_areas))
+        coarse = reachable(problem, headings=2, resolution=256)
+        assert exact.mask[tiny] and fast.mask[tiny] and not coarse.mask[tiny]  # the second pass found it
+        assert fast.stats["method"] == "two pass" and exact.stats["method"] == "exact"
+        assert 0 < fast.stats["full_frames"] < fast.stats["coarse_frames"]
+        assert abs(fast.fraction - exact.fraction) < 1e-4
+        fractions = [d / n for d, n in calls]
+        assert fractions == sorted(fractions) or all(b >= a - 0.35 for a, b in zip(fractions, fractions[1:]))
+        assert calls[-1][0] == calls[-1][1]
+        assert (fast.witnesses[fast.mask] >= 0).all()
+    finally:
+        problem.close()

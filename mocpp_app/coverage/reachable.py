@@ -9,14 +9,15 @@ centre: `headings` are spread evenly over that half-circle. The down camera's sq
 rotates with heading, so its headings are taken modulo 90 degrees (a non-square one: modulo 180).
 A rig's cameras keep their yaw offsets; the model's quality limits apply (coverage/views.py).
 
-Every view is rendered at the model's resolution, one view group per waypoint (so each triangle
-keeps the waypoints that see it). A frame's cost here is mostly fixed (binding, culling, the bitset
-read back): measured under a shared host, 256 px frames cost 1.3-2.8 ms and 1024 px ones 3-12 ms, so
-a quarter-resolution pass saves only a factor 3-4 and misses 0.4-0.6 % of the ssiv area (589 small
-triangles in crevices); re-rendering the doubtful triangles as full-density tiles cost more frames
-than it saved. The full computation takes 37 CPU-s on the manifold (about 20 s on two idle cores),
-and its result is cached on disk per mesh + settings + headings + resolution (atomic writes), so it
-is computed once per structure and model. `resolution=` gives a quicker, coarser estimate.
+Two passes (the default): every frame at 256 px (a 256 px frame costs about a fifth of a 1024 px one
+on llvmpipe), then only the frames in doubt again at full resolution: a frame is in doubt when it saw,
+at 256 px, a neighbour (sharing a vertex) of a triangle no frame saw, and that triangle faces its
+camera and is thinner than two 256 px pixels in it (small, seen edge-on, or cut by the image border),
+so it may have fallen between the coarse pixels. Measured against every frame at full resolution
+(`exact=True`, `mocpp bench reachable`): ssiv and manifold within 0.0006 of the area with 26-30 % of
+the frames rendered again; the sphere needs none. The result is cached on disk per mesh + settings +
+headings + resolution + method (atomic writes), so it is computed once per structure and model.
+`resolution=` gives a quicker, coarser estimate.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import scipy.sparse as sp
 from mocpp_app.coverage.views import CameraViews, camera_axes
 
 _memo: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-CACHE_VERSION = 2  # 2: .npz with witnesses (1: .npy mask only)
+CACHE_VERSION = 3  # 3: two-pass or exact (2: .npz with witnesses, 1: .npy mask only)
 WITNESSES = 3  # waypoints kept per reachable triangle
 
 
@@ -92,7 +93,7 @@ class Reachable:
     stats: dict[str, Any] = field(default_factory=dict)
 
 
-def _key(problem, headings: int, resolution: int) -> str:
+def _key(problem, headings: int, resolution: int, exact: bool = False) -> str:
     payload = json.dumps(
         {
             "v": CACHE_VERSION,
@@ -102,19 +103,20 @@ def _key(problem, headings: int, resolution: int) -> str:
             "settings": problem.settings.to_dict(),
             "headings": headings,
             "resolution": resolution,
+            "exact": bool(exact),
         },
         sort_keys=True,
     )
     return hashlib.sha256(payload.encode()).hexdigest()[:24]
 
 
-def cache_path(problem, headings: int = 8, resolution: int | None = None) -> Path | None:
+def cache_path(problem, headings: int = 8, resolution: int | None = None, exact: bool = False) -> Path | None:
     """The disk cache file of this problem's reachable set (None when caching is off)."""
     folder = cache_dir()
     res = problem.settings.resolution if resolution is None else int(resolution)
     if resolution is None and problem.settings.rig is not None:
         res = 0  # the rig's own resolutions (in the settings' cameras)
-    return None if folder is None else folder / f"reachable-{_key(problem, headings, res)}.npz"
+    return None if folder is None else folder / f"reachable-{_key(problem, headings, res, exact)}.npz"
 
 
 def reachable(
@@ -123,23 +125,25 @@ def reachable(
     use_disk: bool = True,
     resolution: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    exact: bool = False,
 ) -> Reachable:
-    """The reachable set of `problem`: every grid waypoint's views rendered at the model's resolution
-    (or `resolution`, a quicker, coarser estimate), memoised on the problem, cached on disk.
-    `progress(done, total)` (optional) hears the waypoints done as the computation goes."""
+    """The reachable set of `problem`: every grid waypoint's views at the model's resolution (or
+    `resolution`, a quicker, coarser estimate), in two passes unless `exact` (every frame at full
+    resolution, the reference), memoised on the problem, cached on disk. `progress(done, total)`
+    (optional) hears how far it is, in first-pass frame costs (total may change after the first pass)."""
     res = problem.settings.resolution if resolution is None else int(resolution)
     if resolution is None and problem.settings.rig is not None:
         res = 0  # 0: each of the rig's cameras at its own resolution
     memo = _memo.setdefault(problem, {})
-    if (headings, res) in memo:
-        return memo[(headings, res)]
-    path = cache_path(problem, headings, res) if use_disk else None
+    if (headings, res, exact) in memo:
+        return memo[(headings, res, exact)]
+    path = cache_path(problem, headings, res, exact) if use_disk else None
     result = _load(problem, path) if path is not None else None
     if result is None:
-        result = _compute(problem, headings, res, progress)
+        result = _compute(problem, headings, res, progress, exact)
         if path is not None:
             _save(path, result)
-    memo[(headings, res)] = result
+    memo[(headings, res, exact)] = result
     return result
 
 
@@ -221,33 +225,147 @@ def _witnesses(rows: list[np.ndarray], n_faces: int) -> np.ndarray:
     return out
 
 
-PROGRESS_STEPS = 20  # with a progress callback, the waypoints are rendered in about this many batches
+PROGRESS_STEPS = 20  # with a progress callback, each pass is rendered in about this many batches
+COARSE = 256  # first-pass image width
+DOUBT_PIXELS = 2.0  # an unseen neighbour thinner than this in first-pass pixels is rendered again
+FULL_COST = 5  # a full-resolution frame costs about this many first-pass frames (measured: 4.5-5.3)
 
 
-def _compute(problem, headings: int, resolution: int, progress=None) -> Reachable:
+def _render(service, groups: list, progress, done: int, total: int, weight: int) -> list[np.ndarray]:
+    """Visible sets of `groups`, in batches when a progress callback listens (same sets)."""
+    if progress is None:
+        return service.visible_sets(groups)
+    rows: list[np.ndarray] = []
+    step = max(1, -(-len(groups) // PROGRESS_STEPS))
+    for i in range(0, len(groups), step):
+        rows += service.visible_sets(groups[i : i + step])
+        progress(done + weight * min(i + step, len(groups)), total)
+    return rows
+
+
+def _frames(views: list[CameraViews]) -> list[list[CameraViews]]:
+    """One single-frame group per view (camera-major order)."""
+    return [[v.part(i, i + 1)] for v in views for i in range(len(v))]
+
+
+def _doubt_frames(problem, views: list[CameraViews], coarse: list[CameraViews], rows, seen) -> np.ndarray:
+    """Frames whose full-resolution image may show a triangle the first pass missed: the frame saw
+    (at the coarse width) a neighbour of an unseen triangle that is thin in it (_thin_in_view)."""
+    s = problem.structure
+    n_faces = s.triangles
+    unseen = np.flatnonzero(~seen)
+    n_frames = len(rows)
+    if len(unseen) == 0 or n_frames == 0:
+        return np.zeros(0, dtype=np.int64)
+    fv = sp.csr_matrix(
+        (np.ones(3 * n_faces, dtype=np.int8), (np.repeat(np.arange(n_faces), 3), s.faces.ravel())),
+        shape=(n_faces, len(s.vertices)),
+    )
+    adj = (fv @ fv[unseen].T).tocsr()  # (F, |unseen|): shares a vertex
+    counts = np.array([len(r) for r in rows], dtype=np.int64)
+    hits = sp.csr_matrix(
+        (
+            np.ones(int(counts.sum()), dtype=np.int8),
+            (np.repeat(np.arange(n_frames), counts), np.concatenate(rows).astype(np.int64)),
+        ),
+        shape=(n_frames, n_faces),
+    )
+    pair = (hits @ adj).tocoo()  # frame saw a neighbour of an unseen triangle
+    frame, tri = pair.row.astype(np.int64), unseen[pair.col]
+    chunk = 1 << 19  # pairs at a time (bounded memory)
+    thin = np.concatenate(
+        [np.zeros(0, dtype=bool)]
+        + [
+            _thin_in_view(s.vertices[s.faces[tri[i : i + chunk]]], frame[i : i + chunk], views, coarse)
+            for i in range(0, len(frame), chunk)
+        ]
+    )
+    return np.unique(frame[thin])
+
+
+def _thin_in_view(corners: np.ndarray, frame: np.ndarray, views, coarse) -> np.ndarray:
+    """(P,) True where triangle `corners[i]` faces the eye of frame `frame[i]` and what of it can lie
+    in the image is under DOUBT_PIXELS coarse pixels across: its projected height (small, or seen
+    edge-on) or the overlap of its projected box with the image (cut by the image border). A
+    triangle reaching behind the near plane counts as thin (unknown, so rendered again)."""
+    eyes = np.concatenate([v.eyes for v in views])[frame]
+    fwd = np.concatenate([v.forward for v in views])[frame]
+    up = np.concatenate([v.up for v in views])[frame]
+    right = np.cross(fwd, up)
+    th = np.concatenate([np.full(len(v), v.camera.tan_half_fov) for v in coarse])[frame]
+    tv = np.concatenate([np.full(len(v), v.camera.tan_half_v) for v in coarse])[frame]
+    pixel = np.concatenate([np.full(len(v), v.camera.pixel_angle) for v in coarse])[frame]
+    near = np.concatenate([np.full(len(v), v.camera.near) for v in coarse])[frame]
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    facing = np.einsum("ij,ij->i", normal, eyes - corners[:, 0]) > 0
+    rel = corners - eyes[:, None]
+    z = np.einsum("ikj,ij->ik", rel, fwd)
+    behind = (z <= near[:, None]).any(axis=1)
+    zs = np.maximum(z, 1e-9)
+    u = np.einsum("ikj,ij->ik", rel, right) / zs
+    w = np.einsum("ikj,ij->ik", rel, up) / zs
+    e1u, e1w, e2u, e2w = u[:, 1] - u[:, 0], w[:, 1] - w[:, 0], u[:, 2] - u[:, 0], w[:, 2] - w[:, 0]
+    twice_area = np.abs(e1u * e2w - e1w * e2u)
+    longest = np.sqrt(
+        np.max(
+            [e1u**2 + e1w**2, e2u**2 + e2w**2, (u[:, 2] - u[:, 1]) ** 2 + (w[:, 2] - w[:, 1]) ** 2], axis=0
+        )
+    )
+    height = twice_area / np.maximum(longest, 1e-12)
+    over_u = np.minimum(u.max(axis=1), th) - np.maximum(u.min(axis=1), -th)
+    over_w = np.minimum(w.max(axis=1), tv) - np.maximum(w.min(axis=1), -tv)
+    inside = np.minimum(np.minimum(height, over_u), over_w)
+    in_front = (z > near[:, None]).any(axis=1)
+    return facing & in_front & (behind | ((over_u > 0) & (over_w > 0) & (inside < DOUBT_PIXELS * pixel)))
+
+
+def _compute(problem, headings: int, resolution: int, progress=None, exact: bool = False) -> Reachable:
+    """Every waypoint's views at `resolution` (0: each camera's own). Unless `exact`, a first pass
+    renders every frame at COARSE pixels wide (about a fifth of the cost) and only the frames in doubt
+    (_doubt_frames) are rendered again at full resolution; a triangle seen in either counts."""
     t0 = time.perf_counter()
     points = problem.grid.points
     n_faces = problem.structure.triangles
     service = problem.visibility
     frames0 = service.frames_rendered
     views = waypoint_views(problem, points, headings, resolution=resolution or None)
-    groups = _per_point_groups(views, len(points))
-    if progress is None:
-        rows = service.visible_sets(groups)
-    else:  # same sets, in batches of waypoints, so the caller can say how far it is
-        rows = []
-        step = max(1, -(-len(groups) // PROGRESS_STEPS))
-        for i in range(0, len(groups), step):
-            rows += service.visible_sets(groups[i : i + step])
-            progress(min(i + step, len(groups)), len(groups))
+    per = [len(v) // max(len(points), 1) for v in views]
+    two_pass = not exact and all(v.camera.resolution >= 2 * COARSE for v in views)
+    stats: dict[str, Any] = {"resolution": resolution, "waypoints": len(points), "headings": headings}
+    if not two_pass:
+        groups = _per_point_groups(views, len(points))
+        point_rows = _render(service, groups, progress, 0, len(groups), 1)
+        stats["method"] = "exact" if exact else "single pass"
+    else:
+        coarse = [CameraViews(v.camera.scaled(COARSE), v.eyes, v.forward, v.up, v.limits) for v in views]
+        n_frames = sum(len(v) for v in views)
+        guess = n_frames + FULL_COST * n_frames // 4
+        rows = _render(service, _frames(coarse), progress, 0, guess, 1)
+        seen = np.zeros(n_faces, dtype=bool)
+        for r in rows:
+            seen[r] = True
+        doubt = _doubt_frames(problem, views, coarse, rows, seen)
+        full_frames = _frames(views)
+        total = n_frames + FULL_COST * len(doubt)
+        again = _render(service, [full_frames[i] for i in doubt], progress, n_frames, total, FULL_COST)
+        for i, r in zip(doubt.tolist(), again):
+            rows[i] = np.union1d(rows[i], r)
+        # frame -> waypoint (camera-major, each camera's frames point-major)
+        owner = np.concatenate([np.repeat(np.arange(len(points)), k) for k in per])
+        counts = np.array([len(r) for r in rows], dtype=np.int64)
+        m = sp.csr_matrix(
+            (
+                np.ones(int(counts.sum()), dtype=np.int8),
+                (np.repeat(owner, counts), np.concatenate(rows).astype(np.int64) if len(rows) else []),
+            ),
+            shape=(len(points), n_faces),
+        )
+        m.sum_duplicates()
+        point_rows = [m.indices[m.indptr[i] : m.indptr[i + 1]].astype(np.uint32) for i in range(len(points))]
+        stats.update(method="two pass", coarse=COARSE, full_frames=int(len(doubt)), coarse_frames=n_frames)
     seen = np.zeros(n_faces, dtype=bool)
-    for r in rows:
+    for r in point_rows:
         seen[r] = True
-    stats: dict[str, Any] = {
-        "resolution": resolution,
-        "waypoints": len(points),
-        "headings": headings,
-        "frames": service.frames_rendered - frames0,
-        "seconds": round(time.perf_counter() - t0, 3),
-    }
-    return Reachable(_fraction(problem, seen), seen, _witnesses(rows, n_faces), stats)
+    stats["frames"] = service.frames_rendered - frames0
+    stats["seconds"] = round(time.perf_counter() - t0, 3)
+    return Reachable(_fraction(problem, seen), seen, _witnesses(point_rows, n_faces), stats)
