@@ -96,6 +96,7 @@ class InspectionProblem:
         self._lock = threading.Lock()
         self._made = (engine, workers, cache_bytes)
         self._full: InspectionProblem | None = None
+        self.proxy_model: dict[str, Any] | None = None  # calibrate_proxy's fit (None: plain weights)
 
     # -- model parts -------------------------------------------------------------------------
     @cached_property
@@ -193,6 +194,95 @@ class InspectionProblem:
             self._full = full
         return self._full
 
+    @cached_property
+    def _proxy_pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """(a, b): pairs of proxy triangles sharing an edge (coincident corners welded)."""
+        from mocpp_app.geometry.structure import _merged_ids
+
+        f = _merged_ids(self.proxy.vertices)[self.proxy.faces]
+        e = np.sort(np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1).reshape(-1, 2), axis=1)
+        key = e[:, 0] * (np.int64(f.max()) + 1) + e[:, 1]
+        order = np.argsort(key, kind="stable")
+        same = np.flatnonzero(key[order][1:] == key[order][:-1])
+        return order[same] // 3, order[same + 1] // 3
+
+    def _rim(self, covered: np.ndarray) -> np.ndarray:
+        """Covered proxy triangles with an uncovered neighbour: the edge of the seen region, where a
+        proxy triangle is seen only in part (its full-mesh triangles, about half of them)."""
+        a, b = self._proxy_pairs
+        n = len(covered)
+        open_side = np.bincount(a, weights=~covered[b], minlength=n) + np.bincount(
+            b, weights=~covered[a], minlength=n
+        )
+        return covered & (open_side > 0)
+
+    def _proxy_covered_area(self, covered: np.ndarray) -> float:
+        """Covered area on the proxy: the weights of its covered triangles, or with a calibrated
+        model (calibrate_proxy) alpha x the interior ones' + beta x the rim ones'."""
+        areas = self.face_areas
+        if self.proxy_model is None:
+            return float(areas[covered].sum())
+        rim = self._rim(covered)
+        inner = float(areas[covered & ~rim].sum())
+        estimate = self.proxy_model["alpha"] * inner + self.proxy_model["beta"] * float(areas[rim].sum())
+        return min(estimate, float(areas.sum()))
+
+    def calibrate_proxy(self, edges: int = 24, seed: int = 0) -> dict[str, Any] | None:
+        """Fit how much of a proxy-covered region the full mesh really shows, so the search's scores
+        estimate full-mesh scores: a proxy triangle seen anywhere counts whole, but on the full mesh
+        only the parts of it in view count (at the rim of the seen region, about half), and fine
+        relief (a scan's noise) hides some of its small triangles even inside. `edges` random clear
+        grid edges are rendered on both meshes; over single edges and unions of them, the full
+        mesh's covered area is fitted as alpha x interior + beta x rim proxy weight (least squares).
+        Returns the fit (also in `proxy_model`), None without a proxy or edges."""
+        if self.proxy is None or self.grid.count < 2:
+            return None
+        rng = np.random.default_rng(seed)
+        pts = self.grid.points
+        i, j = rng.integers(0, len(pts), (2, 8 * edges))
+        keep = (i != j) & self.distance.segments_clear(pts[i], pts[j], self.settings.safety_buffer)
+        a, b = pts[i[keep]][:edges], pts[j[keep]][:edges]
+        if len(a) == 0:
+            return None
+        with self._lock:
+            on_proxy = self.edge_records(a, b)
+        full = self.full()
+        with full._lock:
+            on_full = full.edge_records(a, b)
+        groups = [[k] for k in range(len(a))]
+        for size in (2, 4, 8, 16, len(a)):
+            groups += [rng.choice(len(a), size=min(size, len(a)), replace=False) for _ in range(4)]
+        rows, target = [], []
+        areas, full_areas = self.face_areas, self.structure.face_areas
+        for g in groups:
+            seen = [on_proxy[k].visible for k in g if not on_proxy[k].collides]
+            if not seen:
+                continue
+            covered = np.zeros(len(areas), dtype=bool)
+            covered[np.concatenate(seen)] = True
+            truth = np.zeros(len(full_areas), dtype=bool)
+            truth[np.concatenate([on_full[k].visible for k in g])] = True
+            rim = self._rim(covered)
+            rows.append((areas[covered & ~rim].sum(), areas[rim].sum()))
+            target.append(full_areas[truth].sum())
+        x, y = np.asarray(rows, dtype=float).reshape(-1, 2), np.asarray(target, dtype=float)
+        if len(y) < 2 or not np.isfinite(x).all():
+            return None
+        (alpha, beta), *_ = np.linalg.lstsq(x, y, rcond=None)
+        alpha, beta = float(np.clip(alpha, 0.0, 1.5)), float(np.clip(beta, 0.0, 1.5))
+        total = float(self.face_areas.sum())
+        rms = float(np.sqrt(np.mean((x @ [alpha, beta] - y) ** 2)) / total)
+        plain = float(np.sqrt(np.mean((x.sum(axis=1) - y) ** 2)) / total)
+        self.proxy_model = {
+            "alpha": round(alpha, 6),
+            "beta": round(beta, 6),
+            "edges": len(a),
+            "samples": len(y),
+            "rms_score_error": round(rms, 6),
+            "rms_score_error_uncalibrated": round(plain, 6),
+        }
+        return self.proxy_model
+
     def score_on_full(self, plans: Sequence[Plan]) -> tuple[list[Evaluation], dict[str, Any]]:
         """Full-mesh scores of plans found on the proxy, and what the proxy got wrong: per plan the
         coverage score on the full mesh minus the proxy's, and the worst (largest) absolute one.
@@ -210,6 +300,7 @@ class InspectionProblem:
             "coverage_score_full_minus_proxy": diff,
             "worst_abs_difference": abs(diff[worst]) if diff else 0.0,
             "worst_plan": worst,
+            "model": self.proxy_model,
         }
 
     def describe(self) -> dict[str, Any]:
@@ -298,7 +389,9 @@ class InspectionProblem:
         seen = [r.visible for r in records if not r.collides]
         if seen:
             covered[np.concatenate(seen)] = True
-        covered_area = float(areas[covered].sum())
+        covered_area = (
+            float(areas[covered].sum()) if self.proxy is None else self._proxy_covered_area(covered)
+        )
         total = float(areas.sum())
         n_coll = int(collides.sum())
         energy = path_energy(points, self.settings.w_trans, self.settings.w_rot)

@@ -164,3 +164,34 @@ def test_proxy_scores_are_fractions_of_the_full_mesh_area():
     with InspectionProblem(s, ModelSettings(resolution=32), proxy=proxy) as problem:
         assert np.array_equal(problem.face_areas, w)
         assert problem.evaluate([0, 1]).total_area == pytest.approx(s.area, rel=1e-9)
+
+
+def test_calibrated_proxy_scores_estimate_the_full_mesh_better():
+    """A noisy open relief planned on a 10x smaller proxy: a proxy triangle seen at all counts
+    whole, so plain proxy scores promise more coverage than the full mesh gives; calibrate_proxy
+    (fitted on random edges rendered on both) brings held-out plans' scores closer to the full mesh's,
+    and the rescoring report carries the fit."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "assets"))
+    import make_structures
+
+    mesh = make_structures.finish([make_structures.relief_dome(96, 60, 1.1, 3.2, 1.0)])
+    mesh.vertices += 0.004 * np.random.default_rng(0).standard_normal(mesh.vertices.shape)
+    s = mesh_structure(mesh)
+    proxy = decimate(s, s.triangles // 10)
+    settings = ModelSettings(resolution=96)
+    with InspectionProblem(s, settings, proxy=proxy) as planning:
+        rng = np.random.default_rng(5)
+        plans = [rng.choice(planning.grid.count, size=5, replace=False) for _ in range(6)]
+        plain = [e.coverage_score for e in planning.evaluate_many(plans)]
+        model = planning.calibrate_proxy(edges=16, seed=1)
+        assert model is not None and 0.0 < model["beta"] < model["alpha"] <= 1.5
+        assert model["rms_score_error"] < model["rms_score_error_uncalibrated"]
+        fitted = [e.coverage_score for e in planning.evaluate_many(plans)]
+        scores, report = planning.score_on_full(plans)
+        truth = np.array([e.coverage_score for e in scores])
+        assert report["model"] == model
+        assert np.abs(truth - fitted).mean() < 0.5 * np.abs(truth - plain).mean()
+        assert report["worst_abs_difference"] == pytest.approx(np.abs(truth - fitted).max(), abs=1e-6)

@@ -121,6 +121,8 @@ def execute(
             save_session(run_to_dict(problem, partial, ref, progress.hypervolume, created))
             last_write[0] = time.monotonic()
 
+    if getattr(problem, "proxy", None) is not None and getattr(problem, "proxy_model", 1) is None:
+        problem.calibrate_proxy()  # the search's scores estimate the full mesh's (problem.py)
     try:
         result = cls().solve(problem, resolved, seed, termination, on_progress)
     except CoverageWorkerError as exc:  # workers keep dying: end the run with what it found
