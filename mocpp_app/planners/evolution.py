@@ -250,11 +250,11 @@ def refine_front(
     problem, plans: list[PlanRecord], params: dict[str, Any], stop: Termination
 ) -> tuple[list[PlanRecord], list[dict[str, Any]]]:
     """plans with the `refine_plans` front plans of lowest coverage score (where evolved plans carry
-    the most detours) replaced by their refined copies. `refine_evaluations` candidate plans are
-    shared between them in that order (what one leaves unused passes on), so the stage is
-    deterministic; `refine_seconds` caps its wall time. A refined plan has a coverage score no
-    worse and a lower energy than its source, so it dominates it and takes its place; each is
-    listed with its index and the source's scores ("start")."""
+    the most detours, and the near-complete energy is decided) replaced by their refined copies.
+    `refine_evaluations` candidate plans are shared between them in that order (what one leaves
+    unused passes on), so the stage is deterministic; `refine_seconds` caps its wall time. A
+    refined plan has a coverage score no worse and a lower energy than its source, so it dominates
+    it and takes its place; each is listed with its index and the source's scores ("start")."""
     from mocpp_app.planners.refine import refine_plan
 
     obj = np.array([r.objectives for r in plans], dtype=float).reshape(-1, 2)

@@ -48,7 +48,7 @@ COMMON_PARAMS = (
         0,
         1_000_000,
     ),
-    Param("refine_seconds", 60.0, "wall-time cap of the final refinement (a safety limit)", 0.0, 3600.0),
+    Param("refine_seconds", 120.0, "wall-time cap of the final refinement (a safety limit)", 0.0, 3600.0),
     Param("refine_plans", 4, "how many front plans (lowest coverage scores first) to refine", 1, 1000),
     Param(
         "operators",
