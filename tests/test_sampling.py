@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -208,3 +209,57 @@ def test_parallel_starts_give_the_same_plans_as_serial(sphere64):
     for a, b in zip(serial.plans, parallel.plans):
         assert np.array_equal(a.waypoints, b.waypoints) and a.energy == b.energy
     assert len(parallel.history) == 4  # one progress report per plan, from the workers
+
+
+def test_dask_starts_give_the_same_plans_as_serial(sphere64):
+    """Starts as tasks on a real Dask LocalCluster (two worker processes): the same plans as one
+    start after another, every plan reported through the one progress callback."""
+    distributed = pytest.importorskip("dask.distributed")
+    from mocpp_app.planners.sampling_dask import use_dask
+
+    serial = run(sphere64, seed=3, f="0.4", starts=2, parallel=1, ip_max_nodes=200)
+    seen = []
+    with (
+        distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+        ) as cluster,
+        use_dask(cluster.scheduler_address),
+    ):
+        remote = run(sphere64, seed=3, f="0.4", starts=2, ip_max_nodes=200, callback=seen.append)
+    assert remote.extra["executor"] == "dask" and serial.extra["executor"] == "in turn"
+    assert [r["start"] for r in remote.extra["per_f"]] == [0, 1]
+    for a, b in zip(serial.plans, remote.plans, strict=True):
+        assert np.array_equal(a.waypoints, b.waypoints) and a.energy == b.energy
+    assert len(seen) == 2 and seen[-1].fraction == 1.0
+
+
+def test_plan_dask_refuses_an_unreachable_scheduler_in_one_line(tmp_path):
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mocpp_app",
+            "plan",
+            "--structure",
+            "sphere",
+            "--planner",
+            "sampling",
+            "--resolution",
+            "64",
+            "--starts",
+            "2",
+            "--f",
+            "0.3",
+            "--dask",
+            "tcp://127.0.0.1:9",
+            "--out",
+            str(tmp_path / "run.json"),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "MOCPP_CACHE_DIR": str(tmp_path)},
+    )
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "cannot connect to the Dask scheduler at tcp://127.0.0.1:9" in out.stderr

@@ -49,6 +49,12 @@ def register(sub) -> None:
         help="stop after this much wall time",
     )
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        default=None,
+        help="sampling planner: run the starts as tasks on this Dask scheduler (e.g. tcp://host:8786)",
+    )
     add_settings_options(p)
     add_planner_params(p, planners)
     p.set_defaults(func=run, use_proxy=True)  # plans on a proxy above the triangle budget
@@ -78,6 +84,10 @@ def run(args) -> int:
     from mocpp_app.runs import SessionStore, show_path, write_json_with_fallback
 
     cls = get_planner(args.planner)
+    if args.dask is not None and cls.name != "sampling":
+        raise MocppError(
+            "--dask runs the sampling planner's starts; for other planners use mocpp experiment --dask"
+        )
     params = planner_params_from_args(args, cls)
     declared = {p.name for p in cls.params} | {"generations", "evaluations"}  # the last two: Termination
     unused = sorted(k[6:] for k, v in vars(args).items() if k.startswith("param_") and v is not None)
@@ -117,9 +127,12 @@ def run(args) -> int:
                 else:
                     bar.write(f"mocpp: warning: {message}")
 
-            result, run_doc = execute(
-                problem, args.planner, params, args.seed, termination, bar, session, warn=warn
-            )
+            from mocpp_app.planners.sampling_dask import use_dask
+
+            with use_dask(args.dask):
+                result, run_doc = execute(
+                    problem, args.planner, params, args.seed, termination, bar, session, warn=warn
+                )
         also = [session[0].root / session[1]] if session else []
         written, error = write_json_with_fallback(out, run_doc, also)
     where = f" session {session[1]}" if session else ""

@@ -600,7 +600,8 @@ def run_start(problem, params: dict[str, Any], fs, seed: int, si: int, q0, reach
         if last is not None and last[:2] == size:
             sol, reused = last[2], True  # the roadmap did not change (e.g. f above the reachable coverage)
         else:
-            sol, reused = solve_tour(graph, params["ip_time_limit"]), False
+            sol = solve_tour(graph, params["ip_time_limit"], max_nodes=params["ip_max_nodes"] or None)
+            reused = False
         last = (*size, sol)
         seq = euler_tour(graph.positions, graph.edges, sol.counts, graph.root)
         pts = graph.positions[seq]
@@ -637,6 +638,8 @@ def run_start(problem, params: dict[str, Any], fs, seed: int, si: int, q0, reach
             "ip_rounds": sol.rounds,
             "ip_cuts": sol.cuts,
             "ip_optimal": sol.optimal,
+            "ip_time_limited": sol.time_limited,
+            "ip_nodes_limited": sol.nodes_limited,
             "ip_status": sol.status,
             "ip_s": 0.0 if reused else round(sol.seconds, 3),
             "ip_cbc_s": 0.0 if reused else round(sol.cbc_seconds, 3),
@@ -649,13 +652,19 @@ def run_start(problem, params: dict[str, Any], fs, seed: int, si: int, q0, reach
 _start_state: dict[str, Any] = {}
 
 
-def _start_init(structure, settings, engine: str, params, fs, seed: int, reach, queue, cancel) -> None:
+def _start_init(
+    structure, settings, engine: str, params, fs, seed: int, reach, queue, cancel, workers: int = 1
+) -> None:
     """A start worker: its own problem (one coverage process: the workers are the parallelism)."""
     import atexit
 
     from mocpp_app.problem import InspectionProblem
 
+    # One render thread per start process: llvmpipe would otherwise start a thread per core in each
+    # of them (read when the GL context is made; GPU drivers ignore it).
+    os.environ.setdefault("LP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // max(1, workers))))
     problem = InspectionProblem(structure, settings, engine=engine, workers=1)
+    problem.visibility.engine  # noqa: B018 - the GL context now, not inside the first start
     atexit.register(problem.close)
     _start_state.update(
         problem=problem, params=params, fs=fs, seed=seed, reach=reach, queue=queue, cancel=cancel
@@ -694,6 +703,7 @@ def _run_parallel(problem, params, fs, seed, starts, reach, workers: int, stop, 
         reach,
         q,
         cancel,
+        workers,
     )
     cancelled = False
     with ProcessPoolExecutor(workers, ctx, _start_init, args) as pool:
@@ -757,7 +767,22 @@ class SamplingPlanner(Planner):
         Param("batch", 32, "samples whose edges are computed together (parallel)", 1, 4096),
         Param("turn_cost", 0.5, "IP turn-cost estimate per traversal, in units of w_rot", 0.0, 2.0),
         Param("shortcut", True, "drop waypoints whose edges only see what the rest of the walk sees"),
-        Param("ip_time_limit", 10.0, "seconds per integer program (best walk kept)", 0.5, 3600.0),
+        Param(
+            "ip_max_nodes",
+            2000,
+            "branch-and-bound nodes per CBC solve (0: no limit); with one CBC thread this keeps the plans "
+            "independent of machine load",
+            0,
+            1 << 30,
+        ),
+        Param(
+            "ip_time_limit",
+            120.0,
+            "seconds per integer program, a backstop (best walk kept; a walk it cut short may depend on "
+            "load)",
+            0.5,
+            3600.0,
+        ),
         Param(
             "reachable",
             True,
@@ -792,10 +817,10 @@ class SamplingPlanner(Planner):
         """One plan per (start, f): per start a roadmap grown through the sorted targets, an IP per f.
         Starts are independent (each has its own seed): with `parallel` > 1 they run in that many
         worker processes, with the same plans as one after another."""
+        from mocpp_app.planners.sampling_dask import connect, dask_address, run_dask
+
         t0 = time.monotonic()
         params = dict(params)
-        reach = _reachable(problem) if params["reachable"] or float(params["f_max"]) <= 0.0 else None
-        fs = self.targets(problem, params, reach)
         if params["start"]:
             if len(params["start"]) != 3:
                 raise MocppError("start must be three numbers x,y,z")
@@ -805,6 +830,17 @@ class SamplingPlanner(Planner):
             starts: list[np.ndarray | None] = [q]
         else:
             starts = [None] * int(params["starts"])
+        if params["f"]:
+            self.targets(problem, params)  # a bad target is refused before anything long starts
+        address = dask_address()
+        client = connect(address) if address is not None else None  # before the long work: fail fast
+        try:
+            reach = _reachable(problem) if params["reachable"] or float(params["f_max"]) <= 0.0 else None
+            fs = self.targets(problem, params, reach)
+        except BaseException:
+            if client is not None:
+                client.close()
+            raise
         use = reach if params["reachable"] else None
         total = len(starts) * len(fs)
         done: dict[tuple[int, int], tuple[PlanRecord, dict[str, Any]]] = {}
@@ -823,7 +859,9 @@ class SamplingPlanner(Planner):
 
         workers = int(params["parallel"]) or min(len(starts), os.cpu_count() or 1)
         workers = max(1, min(workers, len(starts)))
-        if workers > 1:
+        if address is not None:
+            cancelled = run_dask(problem, params, fs, seed, starts, use, client, stop, on_plan)
+        elif workers > 1:
             cancelled = _run_parallel(problem, params, fs, seed, starts, use, workers, stop, on_plan)
         else:
             for si, q0 in enumerate(starts):
@@ -849,6 +887,7 @@ class SamplingPlanner(Planner):
                 "reachable_coverage": None if reach is None else round(reach.fraction, 6),
                 "reachable": None if reach is None else reach.stats,
                 "parallel": workers,
+                "executor": "dask" if address is not None else "processes" if workers > 1 else "in turn",
                 "per_f": reports,
                 "unreachable": [r["message"] for r in reports if not r["reachable"]],
             },
