@@ -262,7 +262,7 @@ def refine_front(
         return plans, []
     front = np.flatnonzero(np.asarray(moocore.is_nondominated(obj), dtype=bool))
     front = front[np.lexsort((obj[front, 1], obj[front, 0]))][: int(params["refine_plans"])]
-    evaluations = int(params.get("refine_evaluations", 160))
+    evaluations = int(params.get("refine_evaluations", 400))
     seconds = float(params["refine_seconds"])
     started = time.monotonic()
     out, info = list(plans), []

@@ -43,12 +43,12 @@ COMMON_PARAMS = (
     Param("refine", True, "at the end, refine the most complete front plans (lower energy, same coverage)"),
     Param(
         "refine_evaluations",
-        160,
+        400,
         "candidate plans the final refinement scores, shared by the refined plans (deterministic)",
         0,
         1_000_000,
     ),
-    Param("refine_seconds", 120.0, "wall-time cap of the final refinement (a safety limit)", 0.0, 3600.0),
+    Param("refine_seconds", 600.0, "wall-time cap of the final refinement (a safety limit)", 0.0, 3600.0),
     Param("refine_plans", 4, "how many front plans (lowest coverage scores first) to refine", 1, 1000),
     Param(
         "operators",
