@@ -27,6 +27,8 @@ FULL = [
     ["sampling", "--structure", "sphere"],
     ["sampling", "--structure", "ssiv", "--f-max", "0.78"],
     ["sampling", "--structure", "manifold", "--f-max", "0.84"],
+    ["dense"],  # issue 19: a full NSGA-II run on a 2M-triangle scan's proxy, re-scored on the full mesh
+    ["dense", "--triangles", "5000000", "--no-run"],  # and the 5M-triangle memory check
 ]
 
 
