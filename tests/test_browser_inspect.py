@@ -134,10 +134,9 @@ def test_camera_images_appear_in_the_panel(page, bench):
     wait(lambda: ip.camera.rendered >= 1, timeout=20)
     page.get_by_text("what the cameras see", exact=False).first.scroll_into_view_if_needed()
     page.wait_for_function(f"({IMAGE_STATS})().length >= 1", timeout=20000)
-    stats = page.evaluate(IMAGE_STATS)
-    assert len(stats) >= 1, stats
-    # side by side: shaded and coloured, each at most 256 px, with the structure in view
-    assert all(w > h for w, h, _ in stats) and max(h for _, h, _ in stats) <= 256
+    # side by side: shaded and coloured, 256 px high, with the structure in view
+    stats = [s for s in page.evaluate(IMAGE_STATS) if s[0] == 2 * s[1] + 4 and s[1] == 256]
+    assert len(stats) >= 1, page.evaluate(IMAGE_STATS)
     assert max(s for _, _, s in stats) > 10, f"uniform camera images: {stats}"
     print(f"\ncamera images: {stats}; last render {ip.camera.last_ms:.0f} ms")
 
@@ -180,36 +179,54 @@ def test_colour_by_best_gsd_recolours_the_mesh(page, bench):
     wait(lambda: not bench.scene.gsd_shown, timeout=20)
 
 
-def test_screenshots_camera_view_and_reachable_overlay(page, bench):
-    wait(lambda: (bench.state.reachable or {}).get("status") in ("ready", "failed"), timeout=120)
-    assert bench.state.reachable["status"] == "ready"
-    bench.grid_cb.value = False
+def test_structure_change_stops_the_flight_then_screenshots(page, bench):
+    """Another structure: the flight stops and its vehicle, images and controls go; on the ssiv
+    (part of it is not reachable from the grid) a plan's camera view and the reachable overlay are
+    the screenshots."""
     ip = bench.inspect_panel
+    page.get_by_role("button", name="Play", exact=True).click(force=True)
+    wait(lambda: ip.playback.playing, timeout=30)
+    bench.structure_dd.value = "ssiv"
+    wait(lambda: bench.state.structure.name == "ssiv", timeout=30)
+    wait(lambda: not ip.playback.playing and ip.track is None, timeout=10)
+    assert bench.scene.vehicle_position is None and ip.playback.play_btn.disabled
+    assert not any(h.visible for h in ip.camera.images)
+    page.wait_for_function(  # the page says no snapshot any more
+        "() => !/snapshot \\d+ of/.test(document.body.innerText)", timeout=30000
+    )
+    wait(lambda: bench.state.problem is not None and bench.state.structure.name == "ssiv", timeout=60)
+    entry = bench.state.start_run("circling", {}, seed=0)
+    wait(lambda: not entry.active, timeout=120)
+    assert entry.status == "finished", entry.error
+    wait(lambda: bench.state.reachable_mask() is not None, timeout=180)
+    unreachable = int((~bench.state.reachable_mask()).sum())
+    assert unreachable > 0
+    step_to_next_plan(page, bench)
+    bench.grid_cb.value = False
     from mocpp_app.coverage.camera_image import CameraImager
 
     # the snapshot where the cameras see most of the structure makes the clearest picture
     imager = CameraImager(bench.state.structure.vertices, bench.state.structure.faces)
     track = ip.track
-    filled = [
-        sum((imager.render(v, max_side=48).ids >= 0).mean() for v in track.views(i))
-        for i in range(len(track))
-    ]
+    in_view = [[(imager.render(v, max_side=48).ids >= 0).mean() for v in track.views(i)] for i in range(len(track))]
+    filled = np.sum(in_view, axis=1)
     n = ip.camera.rendered
     ip.playback.seek(int(np.argmax(filled)))
     wait(lambda: ip.camera.rendered > n, timeout=20)
     page.get_by_text("not reachable from the grid", exact=False).first.wait_for()
     dismiss_notifications(page)
     page.get_by_text("what the cameras see", exact=False).first.scroll_into_view_if_needed()
-    time.sleep(1.5)
+    time.sleep(2.0)
     SHOTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(SHOTS / "workbench-camera.png"))
     page.set_viewport_size({"width": 1280, "height": 720})
     try:
-        time.sleep(1.5)
+        time.sleep(2.0)
         page.get_by_text("what the cameras see", exact=False).first.scroll_into_view_if_needed()
-        time.sleep(0.5)
+        time.sleep(1.0)
         page.screenshot(path=str(SHOTS / "workbench-camera-1280x720.png"))
     finally:
         page.set_viewport_size({"width": 1400, "height": 900})
     frac = bench.state.reachable["fraction"]
-    print(f"\nreachable from the grid: {100 * frac:.1f} %; screenshots in {SHOTS}")
+    print(f"\nssiv: reachable from the grid {100 * frac:.1f} % ({unreachable} triangles not)")
+    print(f"screenshots in {SHOTS}")

@@ -94,6 +94,7 @@ def test_limits_and_reduced_images(problem):
     assert small.ids.shape == (64, 64)
     cam = reduced(views.camera.__class__("x", 0.0, fov_deg=70, resolution=4000, resolution_y=3000), 256)
     assert cam.size == (256, 192) and cam.fov_deg == 70
+    assert imager.render(views, max_side=96, upscale=True).ids.shape == (96, 96)
     img = shaded(small)
     assert img.shape == (64, 64, 3) and img.dtype == np.uint8 and img.std() > 5
     colours = np.zeros((structure.triangles, 3), np.uint8)

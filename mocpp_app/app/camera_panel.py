@@ -21,7 +21,7 @@ from mocpp_app.coverage.camera_image import CameraImager, coloured, shaded
 from mocpp_app.coverage.snapshots import SnapshotTrack
 from mocpp_app.geometry.structure import Structure
 
-IMAGE_SIDE = 256  # px along an image's longer side (the real cameras have 1024 or more)
+IMAGE_SIDE = 256  # px along an image's longer side (a 1024 px camera reduced, a 64 px one drawn finer)
 MAX_CAMERAS = 4  # image slots in the panel; a larger rig shows its first four
 GAP = 4
 
@@ -118,7 +118,7 @@ class CameraPanel:
         face_rgb = colours()
         shots = []
         for views in track.views(index)[:MAX_CAMERAS]:
-            image = imager.render(views, max_side=IMAGE_SIDE)
+            image = imager.render(views, max_side=IMAGE_SIDE, upscale=True)
             hit = image.ids >= 0
             gsd = image.gsd_mm[hit & image.counts]
             shots.append(

@@ -112,12 +112,12 @@ def gsd_legend(scale: GsdScale, engine: str) -> str:
     """The colour scale in words: each bin's range in mm/px, the median, what the rest means."""
     if not np.isfinite(scale.median_mm):
         return "best GSD: the plan covers nothing"
-    parts = [
-        f"{swatch(c)} {lo:.2f}–{hi:.2f}"
-        for c, lo, hi in zip(bin_colours(scale), scale.edges[:-1], scale.edges[1:])
-    ]
+    ranges = list(zip(bin_colours(scale), scale.edges[:-1], scale.edges[1:]))
+    parts = [f"{swatch(c)} {lo:.3g}–{hi:.3g}" for c, lo, hi in ranges]
+    if len(ranges) > 2:
+        parts[-1] += " (the coarsest 5 % of the area)"
     return (
         f"**best GSD (mm/px)**, fine to coarse: {' '.join(parts)}  \n"
-        f"area-weighted median {scale.median_mm:.2f} mm/px (measured by {engine}) · "
+        f"area-weighted median {scale.median_mm:.3g} mm/px (measured by {engine}) · "
         f"{swatch(UNCOVERED)} missed · {swatch(UNREACHABLE)} not reachable from the grid"
     )

@@ -26,10 +26,11 @@ SURFACE = (205, 208, 214)
 AMBIENT = 0.25  # the share of a surface's colour it keeps when seen edge-on
 
 
-def reduced(camera: CameraSpec, max_side: int | None) -> CameraSpec:
-    """The camera with at most `max_side` pixels along its longer side (same FOV, same aspect)."""
+def reduced(camera: CameraSpec, max_side: int | None, upscale: bool = False) -> CameraSpec:
+    """The camera with at most `max_side` pixels along its longer side (same FOV, same aspect);
+    with `upscale`, exactly `max_side` (a small camera drawn finer, for a readable picture)."""
     w, h = camera.size
-    if max_side is None or max(w, h) <= max_side:
+    if max_side is None or max(w, h) == max_side or (max(w, h) < max_side and not upscale):
         return camera
     scale = max_side / max(w, h)
     return dataclasses.replace(
@@ -73,10 +74,13 @@ class CameraImager:
         self._normal = normal / np.where(norm > 0, norm, 1.0)
         self._offset = np.einsum("ij,ij->i", self._normal, tri[:, 0])
 
-    def render(self, views: CameraViews, k: int = 0, max_side: int | None = 256) -> CameraImage:
-        """Pose `k` of `views` seen by its camera at (at most) `max_side` px; None: full resolution."""
+    def render(
+        self, views: CameraViews, k: int = 0, max_side: int | None = 256, upscale: bool = False
+    ) -> CameraImage:
+        """Pose `k` of `views` seen by its camera at (at most, or with `upscale` exactly) `max_side`
+        px along the longer side; None: the camera's own resolution."""
         real = views.camera
-        cam = reduced(real, max_side)
+        cam = reduced(real, max_side, upscale)
         one = CameraViews(cam, views.eyes[k : k + 1], views.forward[k : k + 1], views.up[k : k + 1])
         origins, dirs = pixel_rays(one)
         ids = self._scene.first_hit(origins, dirs, cam.near, cam.far).astype(np.int64)
