@@ -208,8 +208,8 @@ def test_structure_change_stops_the_flight_then_screenshots(page, bench):
     # the snapshot where the cameras see most of the structure makes the clearest picture
     imager = CameraImager(bench.state.structure.vertices, bench.state.structure.faces)
     track = ip.track
-    in_view = [[(imager.render(v, max_side=48).ids >= 0).mean() for v in track.views(i)] for i in range(len(track))]
-    filled = np.sum(in_view, axis=1)
+    views = [track.views(i) for i in range(len(track))]
+    filled = [sum((imager.render(v, 0, 48).ids >= 0).mean() for v in vs) for vs in views]
     n = ip.camera.rendered
     ip.playback.seek(int(np.argmax(filled)))
     wait(lambda: ip.camera.rendered > n, timeout=20)

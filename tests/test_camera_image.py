@@ -102,3 +102,37 @@ def test_limits_and_reduced_images(problem):
     cov = coloured(small, colours)
     hit = small.ids >= 0
     assert (cov[hit][:, 1] > cov[hit][:, 0]).all() and (cov[~hit] == shaded(small)[~hit]).all()
+
+
+def test_best_gsd_colouring_of_a_real_plan(problem):
+    """The workbench's GSD colouring (app/colouring.py) of a real plan's best GSD: every covered
+    triangle in a bin, no other; bins ordered fine to coarse, the last from the area-weighted 95th
+    percentile; the face colours as the 3D view gives them."""
+    from mocpp_app.app.colouring import bin_colours, face_colours, gsd_legend, gsd_scale
+    from mocpp_app.app.scene import COVERED, UNCOVERED, UNREACHABLE
+
+    points = a_plan(problem)
+    ev = problem.evaluate(points)
+    gsd, engine = problem.best_gsd(points)
+    assert (np.isfinite(gsd) == ev.covered).all()
+    scale = gsd_scale(gsd, ev.covered, problem.face_areas)
+    assert ((scale.index >= 0) == ev.covered).all() and scale.bins == 6
+    assert np.all(np.diff(scale.edges) > 0) and scale.edges[0] == gsd[ev.covered].min()
+    assert scale.edges[-1] == gsd[ev.covered].max()
+    for b in range(scale.bins):  # each triangle's GSD lies in its bin
+        g = gsd[scale.index == b]
+        assert g.size == 0 or (g.min() >= scale.edges[b] - 1e-9 and g.max() <= scale.edges[b + 1] + 1e-9)
+    areas = problem.face_areas
+    coarse = scale.index == scale.bins - 1
+    assert 0.02 <= areas[coarse].sum() / areas[ev.covered].sum() <= 0.1
+    reachable = np.ones(len(gsd), bool)
+    missed = np.flatnonzero(~ev.covered)
+    reachable[missed[:5]] = False
+    plain = face_colours(len(gsd), ev.covered, reachable)
+    assert (plain[ev.covered] == COVERED).all() and (plain[missed[:5]] == UNREACHABLE).all()
+    assert (plain[missed[5:]] == UNCOVERED).all()
+    by_gsd = face_colours(len(gsd), ev.covered, reachable, scale)
+    first = scale.index == 0
+    assert (by_gsd[first] == bin_colours(scale)[0]).all() and (by_gsd[missed[5:]] == UNCOVERED).all()
+    legend = gsd_legend(scale, engine)
+    assert f"{scale.edges[0]:.3g}–{scale.edges[1]:.3g}" in legend and "mm/px" in legend
