@@ -162,7 +162,8 @@ def test_runner_writes_valid_session_files_during_and_after_the_run(sphere_probl
     result, run = runner.execute(
         sphere_problem, "nsga2", {"generations": 3, "pop_size": 12}, 0, Termination(), cb, (store, sid)
     )
-    assert len(snapshots) == 3
+    assert "refined" in result.extra  # the default final refinement reports one more snapshot
+    assert len(snapshots) == 4
     for snap in snapshots:
         assert snap["format"] == RUN_FORMAT and snap["plans"] and snap["extra"]["running"]
         assert all(p["nondominated"] for p in snap["plans"])
