@@ -51,6 +51,7 @@ def run(args) -> int:
     ]
     cpu0 = cpu_times()
     worst = 0.0
+    parts: list[str] = []
     for name in names:
         args.structure = name
         with problem_from_args(args) as problem:
@@ -64,6 +65,15 @@ def run(args) -> int:
                 f"{name} {problem.structure.triangles} {len(problem.grid.points)} {fast_s:.1f}"
                 f" {fast.stats['frames']} {fast.stats.get('full_frames', 0)} {fast.fraction:.5f}"
             )
+            if "coarse_s" in fast.stats:
+                say(
+                    f"{name}: two-pass parts: 256 px pass {fast.stats['coarse_s']} s, doubt test "
+                    f"{fast.stats['doubt_s']} s, full-resolution pass {fast.stats['full_s']} s"
+                )
+                parts.append(
+                    f"{name} parts: 256px {fast.stats['coarse_s']} s, doubt test {fast.stats['doubt_s']} s,"
+                    f" full-resolution frames {fast.stats['full_s']} s"
+                )
             if args.no_full:
                 lines.append(row + " - - - - -")
                 continue
@@ -77,6 +87,7 @@ def run(args) -> int:
                 row + f" {full_s:.1f} {full.stats['frames']} {full.fraction:.5f} {diff:+.5f}"
                 f" {full_s / max(fast_s, 1e-9):.2f}x"
             )
+    lines += parts
     lines.append(f"{cpu_share_line(cpu0, cpu_times())}; {_load()} at the end")
     if not args.no_full:
         lines.append(f"worst |difference| {worst:.5f} (target <= 0.002 of the area)")

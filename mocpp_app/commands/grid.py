@@ -9,6 +9,7 @@ from mocpp_app.commands.common import (
     note,
     problem_from_args,
 )
+from mocpp_app.errors import MocppError
 
 
 def register(sub) -> None:
@@ -22,18 +23,28 @@ def register(sub) -> None:
         help="also compute reachable_coverage: the area fraction both cameras see from some candidate "
         "waypoint at some heading (slow the first time, then cached)",
     )
+    p.add_argument(
+        "--exact-reachable",
+        action="store_true",
+        help="with --reachable: every frame at full resolution (the reference; default: two passes, "
+        "within 0.001 of it on the bundled structures)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress or notes on stderr")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    if args.exact_reachable and not args.reachable:
+        raise MocppError("--exact-reachable needs --reachable")
     with problem_from_args(args, workers=None if args.reachable else 1) as problem:
         data = problem.grid.describe()
         if args.reachable:
-            from mocpp_app.coverage.reachable import reachable_coverage
+            from mocpp_app.coverage.reachable import reachable
 
-            fraction, mask = reachable_coverage(problem)
+            r = reachable(problem, exact=args.exact_reachable)
+            fraction, mask = r.fraction, r.mask
             data["reachable_coverage"] = round(fraction, 6)
+            data["reachable_method"] = r.stats.get("method", "")
             data["unreachable_triangles"] = int((~mask).sum())
             data["unreachable_area"] = round(float(problem.face_areas[~mask].sum()), 4)
         if args.out:

@@ -272,51 +272,60 @@ def _doubt_frames(problem, views: list[CameraViews], coarse: list[CameraViews], 
     )
     pair = (hits @ adj).tocoo()  # frame saw a neighbour of an unseen triangle
     frame, tri = pair.row.astype(np.int64), unseen[pair.col]
+    # Facing the eye first (one dot product per pair), then the projection only for those that do.
+    corners_all = s.vertices[s.faces]
+    normal = np.cross(corners_all[:, 1] - corners_all[:, 0], corners_all[:, 2] - corners_all[:, 0])
+    offset = np.einsum("ij,ij->i", normal, corners_all[:, 0])
+    poses = _Poses(views, coarse)
     chunk = 1 << 19  # pairs at a time (bounded memory)
-    thin = np.concatenate(
-        [np.zeros(0, dtype=bool)]
-        + [
-            _thin_in_view(s.vertices[s.faces[tri[i : i + chunk]]], frame[i : i + chunk], views, coarse)
-            for i in range(0, len(frame), chunk)
-        ]
-    )
-    return np.unique(frame[thin])
+    picked = []
+    for i in range(0, len(frame), chunk):
+        f, t = frame[i : i + chunk], tri[i : i + chunk]
+        facing = np.einsum("ij,ij->i", normal[t], poses.eyes[f]) > offset[t]
+        f, t = f[facing], t[facing]
+        picked.append(np.unique(f[_thin_in_view(corners_all[t], f, poses)]))
+    return np.unique(np.concatenate(picked)) if picked else np.zeros(0, dtype=np.int64)
 
 
-def _thin_in_view(corners: np.ndarray, frame: np.ndarray, views, coarse) -> np.ndarray:
-    """(P,) True where triangle `corners[i]` faces the eye of frame `frame[i]` and what of it can lie
-    in the image is under DOUBT_PIXELS coarse pixels across: its projected height (small, or seen
-    edge-on) or the overlap of its projected box with the image (cut by the image border). A
-    triangle reaching behind the near plane counts as thin (unknown, so rendered again)."""
-    eyes = np.concatenate([v.eyes for v in views])[frame]
-    fwd = np.concatenate([v.forward for v in views])[frame]
-    up = np.concatenate([v.up for v in views])[frame]
-    right = np.cross(fwd, up)
-    th = np.concatenate([np.full(len(v), v.camera.tan_half_fov) for v in coarse])[frame]
-    tv = np.concatenate([np.full(len(v), v.camera.tan_half_v) for v in coarse])[frame]
-    pixel = np.concatenate([np.full(len(v), v.camera.pixel_angle) for v in coarse])[frame]
-    near = np.concatenate([np.full(len(v), v.camera.near) for v in coarse])[frame]
-    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    facing = np.einsum("ij,ij->i", normal, eyes - corners[:, 0]) > 0
-    rel = corners - eyes[:, None]
-    z = np.einsum("ikj,ij->ik", rel, fwd)
-    behind = (z <= near[:, None]).any(axis=1)
+class _Poses:
+    """Every frame's pose and coarse camera figures, as flat arrays indexed by global frame."""
+
+    def __init__(self, views: list[CameraViews], coarse: list[CameraViews]) -> None:
+        def per_frame(get) -> np.ndarray:
+            return np.concatenate([np.full(len(v), get(v.camera)) for v in coarse])
+
+        self.eyes = np.concatenate([v.eyes for v in views])
+        self.forward = np.concatenate([v.forward for v in views])
+        self.up = np.concatenate([v.up for v in views])
+        self.right = np.cross(self.forward, self.up)
+        self.tan_h = per_frame(lambda c: c.tan_half_fov)
+        self.tan_v = per_frame(lambda c: c.tan_half_v)
+        self.pixel = per_frame(lambda c: c.pixel_angle)
+        self.near = per_frame(lambda c: c.near)
+
+
+def _thin_in_view(corners: np.ndarray, frame: np.ndarray, poses: _Poses) -> np.ndarray:
+    """(P,) True where what of triangle `corners[i]` can lie in the image of frame `frame[i]` is under
+    DOUBT_PIXELS coarse pixels across: its projected height (small, or seen edge-on) or the overlap of
+    its projected box with the image (cut by the image border). A triangle reaching behind the near
+    plane counts as thin (unknown, so rendered again). Facing is tested by the caller."""
+    rel = corners - poses.eyes[frame][:, None]
+    near = poses.near[frame][:, None]
+    z = np.einsum("ikj,ij->ik", rel, poses.forward[frame])
+    behind = (z <= near).any(axis=1)
     zs = np.maximum(z, 1e-9)
-    u = np.einsum("ikj,ij->ik", rel, right) / zs
-    w = np.einsum("ikj,ij->ik", rel, up) / zs
-    e1u, e1w, e2u, e2w = u[:, 1] - u[:, 0], w[:, 1] - w[:, 0], u[:, 2] - u[:, 0], w[:, 2] - w[:, 0]
-    twice_area = np.abs(e1u * e2w - e1w * e2u)
-    longest = np.sqrt(
-        np.max(
-            [e1u**2 + e1w**2, e2u**2 + e2w**2, (u[:, 2] - u[:, 1]) ** 2 + (w[:, 2] - w[:, 1]) ** 2], axis=0
-        )
-    )
+    u = np.einsum("ikj,ij->ik", rel, poses.right[frame]) / zs
+    w = np.einsum("ikj,ij->ik", rel, poses.up[frame]) / zs
+    du, dw = u - np.roll(u, 1, axis=1), w - np.roll(w, 1, axis=1)  # the three projected edges
+    twice_area = np.abs(du[:, 1] * dw[:, 2] - dw[:, 1] * du[:, 2])
+    longest = np.sqrt((du**2 + dw**2).max(axis=1))
     height = twice_area / np.maximum(longest, 1e-12)
+    th, tv = poses.tan_h[frame], poses.tan_v[frame]
     over_u = np.minimum(u.max(axis=1), th) - np.maximum(u.min(axis=1), -th)
     over_w = np.minimum(w.max(axis=1), tv) - np.maximum(w.min(axis=1), -tv)
     inside = np.minimum(np.minimum(height, over_u), over_w)
-    in_front = (z > near[:, None]).any(axis=1)
-    return facing & in_front & (behind | ((over_u > 0) & (over_w > 0) & (inside < DOUBT_PIXELS * pixel)))
+    in_front = (z > near).any(axis=1)
+    return in_front & (behind | ((over_u > 0) & (over_w > 0) & (inside < DOUBT_PIXELS * poses.pixel[frame])))
 
 
 def _compute(problem, headings: int, resolution: int, progress=None, exact: bool = False) -> Reachable:
@@ -344,7 +353,9 @@ def _compute(problem, headings: int, resolution: int, progress=None, exact: bool
         seen = np.zeros(n_faces, dtype=bool)
         for r in rows:
             seen[r] = True
+        t1 = time.perf_counter()
         doubt = _doubt_frames(problem, views, coarse, rows, seen)
+        t2 = time.perf_counter()
         full_frames = _frames(views)
         total = n_frames + FULL_COST * len(doubt)
         again = _render(service, [full_frames[i] for i in doubt], progress, n_frames, total, FULL_COST)
@@ -363,6 +374,9 @@ def _compute(problem, headings: int, resolution: int, progress=None, exact: bool
         m.sum_duplicates()
         point_rows = [m.indices[m.indptr[i] : m.indptr[i + 1]].astype(np.uint32) for i in range(len(points))]
         stats.update(method="two pass", coarse=COARSE, full_frames=int(len(doubt)), coarse_frames=n_frames)
+        stats.update(
+            coarse_s=round(t1 - t0, 2), doubt_s=round(t2 - t1, 2), full_s=round(time.perf_counter() - t2, 2)
+        )
     seen = np.zeros(n_faces, dtype=bool)
     for r in point_rows:
         seen[r] = True
