@@ -248,6 +248,17 @@ def _frames(views: list[CameraViews]) -> list[list[CameraViews]]:
     return [[v.part(i, i + 1)] for v in views for i in range(len(v))]
 
 
+def _subset(views: list[CameraViews], frames: np.ndarray) -> list[CameraViews]:
+    """The views of the sorted global frame indices `frames` (camera-major), as one view group."""
+    out, offset = [], 0
+    for v in views:
+        idx = frames[(frames >= offset) & (frames < offset + len(v))] - offset
+        if len(idx):
+            out.append(CameraViews(v.camera, v.eyes[idx], v.forward[idx], v.up[idx], v.limits))
+        offset += len(v)
+    return out
+
+
 def _doubt_frames(problem, views: list[CameraViews], coarse: list[CameraViews], rows, seen) -> np.ndarray:
     """Frames whose full-resolution image may show a triangle the first pass missed: the frame saw
     (at the coarse width) a neighbour of an unseen triangle that is thin in it (_thin_in_view)."""
@@ -356,18 +367,23 @@ def _compute(problem, headings: int, resolution: int, progress=None, exact: bool
         t1 = time.perf_counter()
         doubt = _doubt_frames(problem, views, coarse, rows, seen)
         t2 = time.perf_counter()
-        full_frames = _frames(views)
-        total = n_frames + FULL_COST * len(doubt)
-        again = _render(service, [full_frames[i] for i in doubt], progress, n_frames, total, FULL_COST)
-        for i, r in zip(doubt.tolist(), again):
-            rows[i] = np.union1d(rows[i], r)
-        # frame -> waypoint (camera-major, each camera's frames point-major)
+        # Again at full resolution, one group per waypoint (one bitset read back per waypoint)
         owner = np.concatenate([np.repeat(np.arange(len(points)), k) for k in per])
-        counts = np.array([len(r) for r in rows], dtype=np.int64)
+        again_points, first = np.unique(owner[doubt], return_index=True)
+        groups = [_subset(views, f) for f in np.split(doubt, first[1:])] if len(doubt) else []
+        total = n_frames + FULL_COST * len(doubt)
+        weight = FULL_COST * len(doubt) // max(len(groups), 1)
+        again = _render(service, groups, progress, n_frames, total, weight)
+        if progress is not None:
+            progress(total, total)
+        counts = np.array([len(r) for r in rows] + [len(r) for r in again], dtype=np.int64)
         m = sp.csr_matrix(
             (
                 np.ones(int(counts.sum()), dtype=np.int8),
-                (np.repeat(owner, counts), np.concatenate(rows).astype(np.int64) if len(rows) else []),
+                (
+                    np.repeat(np.concatenate([owner, again_points]), counts),
+                    np.concatenate(rows + again).astype(np.int64),
+                ),
             ),
             shape=(len(points), n_faces),
         )
