@@ -186,8 +186,11 @@ def test_structure_change_stops_the_flight_then_screenshots(page, bench):
     ip = bench.inspect_panel
     page.get_by_role("button", name="Play", exact=True).click(force=True)
     wait(lambda: ip.playback.playing, timeout=30)
-    bench.structure_dd.value = "ssiv"
-    wait(lambda: bench.state.structure.name == "ssiv", timeout=30)
+    page.get_by_role("tab", name="Structure").click(force=True)
+    label = page.get_by_text("structure", exact=True).first
+    label.locator("xpath=ancestor::div[.//input][1]//input").first.click(force=True)
+    page.get_by_role("option", name="ssiv").click(force=True)
+    wait(lambda: bench.state.structure.name == "ssiv", timeout=60)
     wait(lambda: not ip.playback.playing and ip.track is None, timeout=10)
     assert bench.scene.vehicle_position is None and ip.playback.play_btn.disabled
     assert not any(h.visible for h in ip.camera.images)
