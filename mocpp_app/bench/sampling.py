@@ -44,6 +44,15 @@ def register(bsub) -> None:
     p.add_argument(
         "--parallel", type=int_at_least(0), default=None, help="processes running starts (0: per core)"
     )
+    p.add_argument(
+        "--versus-serial",
+        action="store_true",
+        help="also run the same starts one after another in this run: the speed-up, and whether the "
+        "plans are identical",
+    )
+    p.add_argument(
+        "--ip-max-nodes", type=int_at_least(0), default=None, help="branch-and-bound nodes per CBC solve"
+    )
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--out", help="also write the run file here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -68,6 +77,8 @@ def run(args) -> int:
         params["ip_time_limit"] = args.ip_time_limit
     if args.parallel is not None:
         params["parallel"] = args.parallel
+    if args.ip_max_nodes is not None:
+        params["ip_max_nodes"] = args.ip_max_nodes
     with problem_from_args(args) as problem:
         from mocpp_app.coverage.reachable import reachable
 
@@ -78,6 +89,14 @@ def run(args) -> int:
         with PlanProgressBar(f"bench sampling {problem.structure.name}", args.quiet) as bar:
             result, doc = execute(problem, "sampling", params, args.seed, Termination(), bar)
         wall = time.perf_counter() - t0
+        versus = None
+        if args.versus_serial:
+            t1 = time.perf_counter()
+            with PlanProgressBar(f"bench sampling {problem.structure.name} in turn", args.quiet) as bar:
+                serial, _ = execute(
+                    problem, "sampling", {**params, "parallel": 1}, args.seed, Termination(), bar
+                )
+            versus = (serial, time.perf_counter() - t1)
         if args.out:
             write_json_atomic(args.out, doc)
         lines = [
@@ -127,6 +146,7 @@ def run(args) -> int:
             f"plans {len(result.plans)} on_front {int(result.nondominated().sum())}",
             f"sweep_wall_s {wall:.1f} (per start {wall / max(args.starts, 1):.1f};"
             f" {result.extra['parallel']} start process(es))",
+            *(_versus_lines(result, wall, *versus) if versus is not None else []),
             f"edges_computed {problem.visibility.edges_computed} coverage_s {problem.visibility.seconds:.1f}",
             f"reference_point {doc['reference_point'][0]:.2f} {doc['reference_point'][1]:.3f}",
             f"hypervolume {doc['hypervolume']:.4f}",
@@ -134,3 +154,19 @@ def run(args) -> int:
         ]
     sys.stdout.write("\n".join(lines) + "\n")
     return 0
+
+
+def _versus_lines(parallel, wall: float, serial, serial_wall: float) -> list[str]:
+    """The parallel run against the same starts one after another: speed-up, identical plans."""
+    same = len(parallel.plans) == len(serial.plans) and all(
+        np.array_equal(a.waypoints, b.waypoints) and a.energy == b.energy
+        for a, b in zip(parallel.plans, serial.plans)
+    )
+    limited = sum(r["ip_time_limited"] for r in parallel.extra["per_f"] + serial.extra["per_f"])
+    return [
+        f"in_turn_wall_s {serial_wall:.1f} parallel_wall_s {wall:.1f}"
+        f" speedup {serial_wall / max(wall, 1e-9):.2f}x ({parallel.extra['parallel']} start processes;"
+        " target >= 1.6x on 20 starts)",
+        f"plans identical {'yes' if same else 'NO'} ({len(parallel.plans)} plans;"
+        f" IPs stopped by the wall-time backstop: {limited})",
+    ]
