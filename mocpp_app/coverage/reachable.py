@@ -284,15 +284,16 @@ def _doubt_frames(problem, views: list[CameraViews], coarse: list[CameraViews], 
     pair = (hits @ adj).tocoo()  # frame saw a neighbour of an unseen triangle
     frame, tri = pair.row.astype(np.int64), unseen[pair.col]
     # Facing the eye first (one dot product per pair), then the projection only for those that do.
-    corners_all = s.vertices[s.faces]
-    normal = np.cross(corners_all[:, 1] - corners_all[:, 0], corners_all[:, 2] - corners_all[:, 0])
-    offset = np.einsum("ij,ij->i", normal, corners_all[:, 0])
+    corners64 = s.vertices[s.faces]
+    normal = np.cross(corners64[:, 1] - corners64[:, 0], corners64[:, 2] - corners64[:, 0])
+    offset = np.einsum("ij,ij->i", normal, corners64[:, 0])
+    corners_all = corners64.astype(np.float32)  # pixel-level tests: float32 is plenty, and half the memory
     poses = _Poses(views, coarse)
     chunk = 1 << 19  # pairs at a time (bounded memory)
     picked = []
     for i in range(0, len(frame), chunk):
         f, t = frame[i : i + chunk], tri[i : i + chunk]
-        facing = np.einsum("ij,ij->i", normal[t], poses.eyes[f]) > offset[t]
+        facing = np.einsum("ij,ij->i", normal[t], poses.eyes64[f]) > offset[t]
         f, t = f[facing], t[facing]
         picked.append(np.unique(f[_thin_in_view(corners_all[t], f, poses)]))
     return np.unique(np.concatenate(picked)) if picked else np.zeros(0, dtype=np.int64)
@@ -305,10 +306,12 @@ class _Poses:
         def per_frame(get) -> np.ndarray:
             return np.concatenate([np.full(len(v), get(v.camera)) for v in coarse])
 
-        self.eyes = np.concatenate([v.eyes for v in views])
-        self.forward = np.concatenate([v.forward for v in views])
-        self.up = np.concatenate([v.up for v in views])
-        self.right = np.cross(self.forward, self.up)
+        self.eyes64 = np.concatenate([v.eyes for v in views])
+        self.eyes = self.eyes64.astype(np.float32)
+        forward = np.concatenate([v.forward for v in views])
+        up = np.concatenate([v.up for v in views])
+        self.forward, self.up = forward.astype(np.float32), up.astype(np.float32)
+        self.right = np.cross(forward, up).astype(np.float32)
         self.tan_h = per_frame(lambda c: c.tan_half_fov)
         self.tan_v = per_frame(lambda c: c.tan_half_v)
         self.pixel = per_frame(lambda c: c.pixel_angle)
