@@ -62,6 +62,7 @@ PARAM_WORDS: dict[str, tuple[str, str]] = {
     "refine": ("refine the front at the end", ""),
     "refine_seconds": ("refinement time limit", "s"),
     "refine_plans": ("plans to refine", "plans"),
+    "refine_evaluations": ("refinement budget", "plans scored"),
     "operators": ("operator set", ""),
     "f": ("coverage targets f", "0–1, comma-separated"),
     "f_max": ("largest coverage target", "0–1; 0 = reachable"),
@@ -78,6 +79,7 @@ PARAM_WORDS: dict[str, tuple[str, str]] = {
     "turn_cost": ("turn cost estimate", "× w_rot"),
     "shortcut": ("drop redundant waypoints", ""),
     "ip_time_limit": ("integer program time limit", "s"),
+    "ip_max_nodes": ("integer program node limit", "0 = no limit"),
     "reachable": ("aim at reachable coverage", ""),
     "parallel": ("parallel processes", "0 = one per core"),
 }
@@ -132,10 +134,14 @@ def param_hint(p: Param) -> str:
 
 
 def _step(value: float, low: float | None, high: float | None) -> float:
+    """The input's step (viser derives the digits it keeps from it): fine enough for the default's
+    own digits (a 2.5 mm GSD limit, a 0.05 energy weight) and for the range."""
     if isinstance(value, int) and not isinstance(value, bool):
         return 1
     span = (high - low) if low is not None and high is not None else abs(value) or 1.0
-    return 10.0 ** round(math.log10(max(span, 1e-6)) - 3)
+    by_span = 10.0 ** round(math.log10(max(span, 1e-6)) - 3)
+    by_value = 10.0 ** (math.floor(math.log10(abs(value))) - 2) if value else 0.1
+    return min(by_span, by_value)
 
 
 class SettingsControls:
