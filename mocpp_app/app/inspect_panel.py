@@ -169,6 +169,11 @@ class InspectPanel:
             with self.state.lock:
                 sel.rendered = True
                 self.shown = (sel.run_key, sel.uid)
+            self.last_selection_ms = 1000.0 * (time.perf_counter() - t0)
+            self.refresh_text(force=True)
+            self.export_plan_btn.disabled = False
+            self.refine_btn.disabled = self.state.runs[sel.run_key].active
+            self.bench.mission.on_selection(sel.run_key)
             self._gsd = None
             self.camera.clear()
             if prob is not None and len(points) >= 2:
@@ -184,11 +189,6 @@ class InspectPanel:
                 self.bench.executor.submit(self.bench._guarded, self._apply_colouring)
             else:
                 self.gsd_md.visible = False
-            self.last_selection_ms = 1000.0 * (time.perf_counter() - t0)
-            self.refresh_text(force=True)
-            self.export_plan_btn.disabled = False
-            self.refine_btn.disabled = self.state.runs[sel.run_key].active
-            self.bench.mission.on_selection(sel.run_key)
             self.drawn_seq = sel.seq
             self.state._bump()
 
