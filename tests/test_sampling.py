@@ -178,7 +178,7 @@ def sphere64(tmp_path_factory):
 
 def test_sphere_full_coverage_from_one_start_is_reached(sphere64):
     """The whole sphere is reachable: f = 1.0 must be reached, not given up on."""
-    result = run(sphere64, seed=0, f="0.5,1.0", ip_time_limit=5)
+    result = run(sphere64, seed=0, f="0.5,1.0", ip_max_nodes=100)
     assert result.extra["reachable_coverage"] == 1.0
     for plan, rep in zip(result.plans, result.extra["per_f"]):
         assert rep["reachable"], rep["message"]
@@ -189,7 +189,7 @@ def test_sphere_full_coverage_from_one_start_is_reached(sphere64):
 
 def test_unreachable_only_above_the_reachable_coverage(box_problem):
     """On the box (reachable REACHABLE), f below it is reached, f above it reported unreachable."""
-    result = run(box_problem, f=f"{REACHABLE - 0.05:.4f},0.95", ip_time_limit=5)
+    result = run(box_problem, f=f"{REACHABLE - 0.05:.4f},0.95", ip_max_nodes=100)
     low, high = result.extra["per_f"]
     reach = result.extra["reachable_coverage"]
     assert REACHABLE - 0.01 <= reach < 0.95  # the bottom face shows at a few silhouette pixels at 32 px
@@ -201,14 +201,16 @@ def test_unreachable_only_above_the_reachable_coverage(box_problem):
 
 
 def test_parallel_starts_give_the_same_plans_as_serial(sphere64):
-    serial = run(sphere64, seed=7, f="0.3,0.6", starts=2, parallel=1, ip_time_limit=20)
-    parallel = run(sphere64, seed=7, f="0.3,0.6", starts=2, parallel=2, ip_time_limit=20)
+    serial = run(sphere64, seed=7, f="0.3,0.6", starts=2, parallel=1, ip_max_nodes=200)
+    parallel = run(sphere64, seed=7, f="0.3,0.6", starts=2, parallel=2, ip_max_nodes=200)
     assert parallel.extra["parallel"] == 2 and serial.extra["parallel"] == 1
     assert len(serial.plans) == len(parallel.plans) == 4
     assert [r["start"] for r in parallel.extra["per_f"]] == [0, 0, 1, 1]
     for a, b in zip(serial.plans, parallel.plans):
         assert np.array_equal(a.waypoints, b.waypoints) and a.energy == b.energy
     assert len(parallel.history) == 4  # one progress report per plan, from the workers
+    # deterministic by construction (one CBC thread, node limit), not by luck: no wall-time stop
+    assert not any(r["ip_time_limited"] for r in serial.extra["per_f"] + parallel.extra["per_f"])
 
 
 def test_dask_starts_give_the_same_plans_as_serial(sphere64):
