@@ -14,6 +14,11 @@ observes (planners/tour_ip.py), and its Euler tour is scored with the real energ
 f values are processed in increasing order on one growing roadmap per start: the roadmap for f_i is
 exactly the prefix the sequential algorithm would have built (samples computed ahead in a batch stay
 pending), so the sweep costs about one roadmap instead of eleven.
+
+Starts are independent and depend only on (seed, start index): they run in turn, in `parallel` spawned
+processes, or as Dask tasks (planners/sampling_dask.py), with the same plans. That needs a
+deterministic IP: CBC runs on one thread with a node limit per solve (`ip_max_nodes`); the wall-time
+limit (`ip_time_limit`) is only a backstop, and a plan it cut short says so (`ip_time_limited`).
 """
 
 from __future__ import annotations
