@@ -220,12 +220,15 @@ def test_structure_change_stops_the_flight_then_screenshots(page, bench):
     dismiss_notifications(page)
     page.get_by_text("what the cameras see", exact=False).first.scroll_into_view_if_needed()
     time.sleep(2.0)
+    dismiss_notifications(page)  # the software-WebGL notice comes back with the new structure
+    time.sleep(0.5)
     SHOTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(SHOTS / "workbench-camera.png"))
     page.set_viewport_size({"width": 1280, "height": 720})
     try:
         time.sleep(2.0)
         page.get_by_text("what the cameras see", exact=False).first.scroll_into_view_if_needed()
+        dismiss_notifications(page)
         time.sleep(1.0)
         page.screenshot(path=str(SHOTS / "workbench-camera-1280x720.png"))
     finally:
