@@ -40,6 +40,13 @@ IMAGE_STATS = """() => Array.from(document.querySelectorAll('img'))
   })"""
 
 
+# Scroll the panel so the first camera image (shaded | coloured, 516 x 256) sits in the middle.
+SCROLL_TO_IMAGES = """() => {
+  const img = Array.from(document.querySelectorAll('img')).find(i => i.naturalWidth === 516);
+  if (img) img.scrollIntoView({block: 'center'});
+}"""
+
+
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     t0 = time.perf_counter()
@@ -217,22 +224,25 @@ def test_structure_change_stops_the_flight_then_screenshots(page, bench):
     ip.playback.seek(int(np.argmax(filled)))
     wait(lambda: ip.camera.rendered > n, timeout=20)
     page.get_by_text("not reachable from the grid", exact=False).first.wait_for()
-    dismiss_notifications(page)
-    page.get_by_text("what the cameras see", exact=False).first.scroll_into_view_if_needed()
-    time.sleep(2.0)
-    dismiss_notifications(page)  # the software-WebGL notice comes back with the new structure
-    time.sleep(0.5)
+    # seen from a little below the base: the base plate's underside is what no waypoint sees
+    structure = bench.state.structure
+    centre = np.asarray(structure.centre, float)
+    look = np.array([0.55, -0.65, -0.3]) / np.linalg.norm([0.55, -0.65, -0.3])
+    for client in bench.server.get_clients().values():
+        client.camera.position = tuple(centre + look * 2.4 * structure.longest_side)
+        client.camera.look_at = tuple(centre)
     SHOTS.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(SHOTS / "workbench-camera.png"))
-    page.set_viewport_size({"width": 1280, "height": 720})
-    try:
+    for name, width, height in (
+        ("workbench-camera.png", 1400, 900),
+        ("workbench-camera-1280x720.png", 1280, 720),
+    ):
+        page.set_viewport_size({"width": width, "height": height})
         time.sleep(2.0)
-        page.get_by_text("what the cameras see", exact=False).first.scroll_into_view_if_needed()
-        dismiss_notifications(page)
-        time.sleep(1.0)
-        page.screenshot(path=str(SHOTS / "workbench-camera-1280x720.png"))
-    finally:
-        page.set_viewport_size({"width": 1400, "height": 900})
+        page.evaluate(SCROLL_TO_IMAGES)
+        dismiss_notifications(page)  # the software-WebGL notice comes back with the new structure
+        time.sleep(1.5)
+        page.screenshot(path=str(SHOTS / name))
+    page.set_viewport_size({"width": 1400, "height": 900})
     frac = bench.state.reachable["fraction"]
     print(f"\nssiv: reachable from the grid {100 * frac:.1f} % ({unreachable} triangles not)")
     print(f"screenshots in {SHOTS}")
