@@ -225,5 +225,8 @@ def test_refine_stage_replaces_front_plans_by_cheaper_ones_deterministically(sph
         np.all(q <= p) and np.any(q < p) for p in front for q in obj
     )
     assert hypervolume(front, ref) > hypervolume(plain.objectives()[plain.nondominated()], ref)
-    last = refined.history[-1]  # the history ends at the refined front
-    assert "refined" in last.message and last.hypervolume == pytest.approx(hypervolume(front, ref))
+    from mocpp_app.planners.reference import reference_point
+
+    last = refined.history[-1]  # the history ends at the refined front (at the run's reference point)
+    assert "refined" in last.message
+    assert last.hypervolume == pytest.approx(hypervolume(front, reference_point(sphere_problem)))

@@ -451,6 +451,8 @@ def refine_plan(
         chosen = [(kind, stretch)]
         new_path = _apply(cur, [stretch])
         for kind2, stretch2, _ in passed[1:]:  # moves far apart, each good alone: add them one by one
+            if max_evaluations is not None and evaluations >= max_evaluations:
+                break
             lo, hi, _ = stretch2
             if not all(hi + 2 <= d[1][0] or d[1][1] + 2 <= lo for d in chosen):
                 continue
