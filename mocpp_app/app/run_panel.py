@@ -111,9 +111,12 @@ class RunPanel:
             self.state.set_error("")
             self.run_md.content = f"started **{planner_label(entry.planner)}** run `{entry.key}`"
         finally:
+            # The guard runs from when the start is done, not from the press: on a loaded host the
+            # start job can take longer than the guard, and a double click's second press (sent
+            # before the page learnt Start is disabled) may only be handled after it.
+            self._last_start = time.monotonic()
             self._start_pending = False
-            rest = max(0.0, START_GUARD_S - (time.monotonic() - self._last_start))
-            timer = threading.Timer(rest, self._enable_start)
+            timer = threading.Timer(START_GUARD_S, self._enable_start)
             timer.daemon = True
             timer.start()
 
