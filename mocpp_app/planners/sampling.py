@@ -865,7 +865,7 @@ class SamplingPlanner(Planner):
         workers = int(params["parallel"]) or min(len(starts), os.cpu_count() or 1)
         workers = max(1, min(workers, len(starts)))
         if address is not None:
-            cancelled = run_dask(problem, params, fs, seed, starts, use, client, stop, on_plan)
+            cancelled = run_dask(problem, params, fs, seed, starts, use, client, stop, on_plan, run_start)
         elif workers > 1:
             cancelled = _run_parallel(problem, params, fs, seed, starts, use, workers, stop, on_plan)
         else:

@@ -57,10 +57,10 @@ def _problem(structure, settings, engine: str):
 
 
 def start_task(payload: tuple, si: int, q0) -> list[tuple]:
-    """One start on a Dask worker: its plans (si, fi, plan, report), one per target f."""
-    from mocpp_app.planners.sampling import run_start
-
-    structure, settings, engine, params, fs, seed, reach = payload
+    """One start on a Dask worker: its plans (si, fi, plan, report), one per target f. The start
+    function comes with the payload (the sampling planner's run_start, pickled by name), so this
+    module does not import the planner that imports it."""
+    structure, settings, engine, params, fs, seed, reach, run_start = payload
     problem = _problem(structure, settings, engine)
     out: list[tuple] = []
     run_start(problem, params, fs, seed, si, q0, reach, lambda: False, lambda *plan: out.append(plan))
@@ -89,13 +89,14 @@ def run_dask(
     client,
     stop: Callable[[], bool],
     on_plan: Callable[..., None],
+    run_start: Callable[..., bool],
 ) -> bool:
     """Every start as a task on the cluster of `client` (closed at the end); each start's plans reach
     `on_plan` when its task ends. Returns True when `stop()` cancelled the rest."""
     cancelled = False
     try:
         engine = problem.visibility.engine_name
-        payload = (problem.structure, problem.settings, engine, params, fs, seed, reach)
+        payload = (problem.structure, problem.settings, engine, params, fs, seed, reach, run_start)
         [shared] = client.scatter([payload], hash=False)
         stamp = time.monotonic_ns()
         pending = {
