@@ -783,8 +783,8 @@ class SamplingPlanner(Planner):
         Param(
             "ip_time_limit",
             120.0,
-            "seconds per integer program, a backstop (best walk kept; a walk it cut short may depend on "
-            "load)",
+            "CPU seconds per integer program (CBC's included), a backstop (best walk kept; a walk it cut "
+            "short may depend on load)",
             0.5,
             3600.0,
         ),

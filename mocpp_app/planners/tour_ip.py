@@ -12,7 +12,8 @@ uses f must cross delta(S), and an even-degree subgraph crosses it an even numbe
 
 Determinism: the same graph gives the same walk on any machine load. CBC runs on one thread and each
 solve is bounded by a node count (`max_nodes`) and the cut loop by a round count; the wall-time limit
-is only a backstop (a solve it stops is marked `time_limited`, and only such a walk may depend on load).
+is only a backstop, counted in CPU seconds (this process and CBC) so that a loaded machine rarely reaches
+it; a solve it stops is marked `time_limited`, and only such a walk may depend on load.
 """
 
 from __future__ import annotations
@@ -62,6 +63,23 @@ class TourSolution:
     cbc_seconds: float = 0.0  # inside CBC (the rest: building the model, cover rows, cuts, repairs)
     time_limited: bool = False  # the wall-time backstop ended a solve: the walk may depend on load
     nodes_limited: bool = False  # some solve stopped at max_nodes (deterministic, maybe not optimal)
+
+
+try:
+    import resource
+
+    _HAVE_RUSAGE = True
+except ImportError:  # pragma: no cover - Windows
+    _HAVE_RUSAGE = False
+
+
+def cpu_seconds() -> float:
+    """CPU seconds of this process and its finished children (CBC runs as a child): the IP's time
+    budget, which a loaded machine stretches far less than wall time (wall time off POSIX)."""
+    if not _HAVE_RUSAGE:
+        return time.perf_counter()
+    child = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + child.ru_utime + child.ru_stime
 
 
 def cover_rows(visible: list[np.ndarray], n_edges: int) -> tuple[list[np.ndarray], int]:
@@ -215,6 +233,7 @@ def solve_tour(
     (the default) the result then depends only on the graph, as long as `time_limit` is not reached.
     """
     t0 = time.perf_counter()
+    c0 = cpu_seconds()
     n, e_arr, costs = graph.n_vertices, np.asarray(graph.edges, dtype=np.int64), np.asarray(graph.costs)
     n_e = len(e_arr)
     rows, n_tri = cover_rows(graph.visible, n_e)
@@ -272,7 +291,7 @@ def solve_tour(
             "nothing to observe",
         )
     while rounds < max_rounds:
-        remaining = time_limit - (time.perf_counter() - t0)
+        remaining = time_limit - (cpu_seconds() - c0)
         if remaining <= 0.05:
             messages.append("IP time limit reached; kept the best connected walk")
             time_limited = True
@@ -290,16 +309,17 @@ def solve_tour(
             solver = pulp.PULP_CBC_CMD(
                 msg=False,
                 timeLimit=max(1, int(np.ceil(remaining))),
+                timeMode="cpu" if _HAVE_RUSAGE else "elapsed",
                 warmStart=warm,
                 gapRel=gap,
                 threads=threads,
                 options=options,
                 maxNodes=max_nodes,
             )
-        tc = time.perf_counter()
+        tc, cc = time.perf_counter(), cpu_seconds()
         prob.solve(solver)
-        spent = time.perf_counter() - tc
-        cbc_s += spent
+        spent = cpu_seconds() - cc
+        cbc_s += time.perf_counter() - tc
         if prob.sol_status != pulp.LpSolutionOptimal:
             # CBC stopped early: on the node limit (deterministic) or on the wall time (not)
             if spent >= max(1, int(np.ceil(remaining))) - 0.05:
