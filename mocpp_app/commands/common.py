@@ -139,8 +139,6 @@ def problem_from_args(
         getattr(args, "up_axis", None) or "z",
         lambda m: note(args, m),
     )
-    if structure.dropped_degenerate:
-        note(args, f"dropped {structure.dropped_degenerate} zero-area triangles from {args.structure}")
     n = workers if workers is not None else (args.workers or default_workers(args.engine))
     if n < 1:
         raise MocppError(f"--workers must be at least 1, got {n}")
