@@ -298,6 +298,12 @@ class ModelSettings:
         return out
 
     @property
+    def camera_far(self) -> float:
+        """The farthest any camera sees (m): the rig's largest far plane (--cameras), else `far`. What
+        the grid's far filter and the planners' reach use, so a rig's range is what counts."""
+        return max(float(c.far) for c in self.cameras())
+
+    @property
     def limits(self) -> tuple[float, float]:
         """(max incidence deg, max GSD mm); 0 is no limit."""
         return (self.max_incidence_deg, self.max_gsd_mm)

@@ -284,3 +284,53 @@ def test_bad_camera_files_and_unreachable_gsd_are_one_line(tmp_path):
     out = mocpp("grid", "--structure", "sphere", "--max-gsd-mm", "0.4", "--volume-scaling", "30",
                 "--buffer", "0.45", "--safety-buffer", "0.3")  # fmt: skip
     assert "the closest candidate waypoint is 0.548 m away" in out.stderr and "smaller --buffer" in out.stderr
+
+
+@pytest.mark.parametrize("name", ["sphere", "ssiv"])
+def test_prepass_split_covers_exactly_what_the_rule_on_every_fragment_covers(sphere, name):
+    """The prepass marks pieces wholly inside the counting ball with the unlimited shader and skips
+    those wholly outside (raster.SPLIT_VERTEX_SHADER): the covered sets are identical to the rule
+    applied on every fragment, for GSD only, incidence only and both, and the limits bind."""
+    from mocpp_app.bench.coverage import random_clear_edges
+    from mocpp_app.coverage.raster import RasterEngine
+
+    structure = sphere if name == "sphere" else load_structure(name)
+    with InspectionProblem(structure, ModelSettings(resolution=RES)) as problem:
+        a, b = random_clear_edges(problem, 6, 5)
+    split = RasterEngine(structure.vertices, structure.faces, mode="prepass")
+    every = RasterEngine(structure.vertices, structure.faces, mode="prepass", quality_split=False)
+    assert split.quality_split and not every.quality_split
+    cams = ModelSettings(resolution=256).cameras()
+    for limits in ((0.0, 8.0), (45.0, 0.0), (60.0, 8.0)):
+        unlimited = limited = 0
+        for p, q in zip(a, b):
+            views = edge_views(p, q, cams, structure.centre, 2.0, limits)
+            got, want = split.visible(views), every.visible(views)
+            assert np.array_equal(got, want), (limits, len(np.setxor1d(got, want)))
+            unlimited += len(split.visible(edge_views(p, q, cams, structure.centre, 2.0, (0.0, 0.0))))
+            limited += len(got)
+        assert 0 < limited < unlimited, limits
+
+
+def test_a_rigs_far_plane_sets_the_grids_far_filter(tmp_path, sphere):
+    """With --cameras the grid drops the points no camera of the rig reaches (its largest far), not
+    those beyond the square --far: a rig of 4 m cameras gives the grid of --far 4, whatever --far is."""
+    rig = [
+        {"name": "side", "pitch_deg": 0, "fov_h_deg": 46, "resolution_x": RES, "near": 0.1, "far": 3.0},
+        {"name": "down", "pitch_deg": -90, "fov_h_deg": 46, "resolution_x": RES, "near": 0.1, "far": 4.0},
+    ]
+    path = tmp_path / "rig.json"
+    path.write_text(json.dumps(rig))
+    settings = ModelSettings(resolution=RES).with_rig(load_cameras(path))
+    assert settings.far == 10.0 and settings.camera_far == 4.0
+    assert ModelSettings(far=7.0).camera_far == 7.0  # no rig: the square cameras' --far
+
+    def count(*args: str) -> int:
+        out = mocpp("grid", "--structure", "sphere", *args)
+        assert out.returncode == 0, out.stderr
+        return json.loads(out.stdout)["count"]
+
+    with_rig, far4, far10 = count("--cameras", str(path)), count("--far", "4"), count()
+    assert with_rig == far4 < far10
+    keep_far = "--no-drop-far-points"
+    assert count("--cameras", str(path), keep_far) == count("--far", "4", keep_far)

@@ -47,6 +47,12 @@ def register(bsub) -> None:
     p.add_argument("--grid", action="store_true", help="print the grid build time")
     p.add_argument("--no-embree", action="store_true", help="time the main engine only (no ratio)")
     p.add_argument(
+        "--no-limits",
+        action="store_true",
+        help="skip the quality-limits line (the main engine on the same views without and with limits:"
+        " those given, else --max-incidence-deg 60 --max-gsd-mm 8)",
+    )
+    p.add_argument(
         "--edges", type=int_at_least(1), default=20, help="random collision-free grid edges (default 20)"
     )
     p.add_argument("--main", default="raster", choices=ENGINE_CHOICES[1:], help="engine to measure")
@@ -166,6 +172,14 @@ def run(args) -> int:
         print(f"speed ratio (embree / {args.main}): {t_ref / t_main:.1f}")
         print(f"area-weighted recall: {recall:.4f}")
         print(f"area-weighted precision: {precision:.4f}")
+    if not args.no_limits:
+        limits = s.limits if s.has_limits else BENCH_LIMITS
+        off, on = limits_cost(main, a, b, s.cameras(), structure.centre, s.snapshot_spacing, limits)
+        print(
+            f"{args.main} quality limits ms/frame (CPU; --max-incidence-deg {limits[0]:g}"
+            f" --max-gsd-mm {limits[1]:g}): without {1000 * off / frames:.2f},"
+            f" with {1000 * on / frames:.2f}, ratio {on / off:.3f}"
+        )
     if args.memory:
         per_m = 1e6 / max(structure.triangles, 1)
         for (name, cur, peak), (_, prev, prev_peak) in zip(steps[1:], steps[:-1]):
@@ -178,6 +192,30 @@ def run(args) -> int:
         print(f"memory peak over start: {total:.0f} MB ({total * per_m:.0f} MB per million triangles)")
     problem.close()
     return 0
+
+
+# The limits the quality line uses when none are given (issue 23's example: 60 deg, 8 mm).
+BENCH_LIMITS = (60.0, 8.0)
+
+
+def limits_cost(engine, a, b, cameras, centre, spacing: float, limits, reps: int = 2) -> tuple[float, float]:
+    """CPU seconds of the engine on the same edges' views without and with the quality limits,
+    interleaved edge by edge, each the sum over edges of the fastest of `reps` (a ratio that holds
+    on a loaded machine: other processes' time is not counted)."""
+    pairs = [
+        tuple(edge_views(p, q, cameras, centre, spacing, lim) for lim in ((0.0, 0.0), tuple(limits)))
+        for p, q in zip(a, b)
+    ]
+    engine.visible(pairs[0][1])  # warm up the limited programs
+    best = np.full((2, len(pairs)), np.inf)
+    for _ in range(reps):
+        for i, pair in enumerate(pairs):
+            for k, views in enumerate(pair):
+                t0 = time.process_time()
+                engine.visible(views)
+                best[k, i] = min(best[k, i], time.process_time() - t0)
+    off, on = best.sum(axis=1)
+    return float(off), float(on)
 
 
 def agreement(areas: np.ndarray, main_sets, ref_sets) -> tuple[float, float]:

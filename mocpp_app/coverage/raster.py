@@ -32,7 +32,9 @@ programs made on first use (the unlimited programs stay as they are): the vertex
 world position and the piece's face normal (a flat attribute: the vertex buffer is a triangle soup),
 the fragment shader gets distance along the ray and incidence from the camera position. ``single``,
 ``culled`` and ``readback`` write ID 0 (nothing) where the nearest fragment does not count, but its
-depth always (it still hides what is behind it); ``prepass`` marks only counting fragments.
+depth always (it still hides what is behind it); ``prepass`` marks only counting fragments, and
+pays for the rule only on pieces the counting ball cuts (SPLIT_VERTEX_SHADER: pieces wholly inside
+it are marked by the unlimited shader, pieces wholly outside not at all).
 `best_gsd` (compute modes) is the prepass with an atomicMin of the GSD's float bits (positive floats
 order as their bits) into a per-piece buffer.
 
@@ -186,6 +188,70 @@ void main() {
 }
 """
 )
+# The coverage marking pass of prepass with limits: the rule, no best-GSD buffer (a masked branch is
+# still executed on llvmpipe: keeping best_gsd's atomicMin out of it saves 15 % per frame on the sphere).
+COUNT_MARK_FRAGMENT_SHADER = (
+    """
+#version 430
+layout(early_fragment_tests) in;
+uniform uint id_offset;
+layout(std430, binding = 1) buffer Seen { uint bits[]; };
+"""
+    + QUALITY_RULE
+    + """
+void main() {
+    if (ray_r2() > rho2) return;
+    uint j = uint(gl_PrimitiveID) + id_offset;
+    uint m = 1u << (j & 31u);
+    if ((bits[j >> 5] & m) == 0u) atomicOr(bits[j >> 5], m);
+}
+"""
+)
+# The split (RasterEngine quality_split, prepass): per frame every piece falls in one class, from its
+# bounding ball (centre c, radius R) against the counting ball (the same rho2 as above, with the plane
+# distance taken at c so the three vertices agree): 0, every point counts ((|c - eye| + R)^2 below
+# rho2 by a margin); 2, no point counts ((|c - eye| - R)^2 above it by a margin); 1, the rest. The
+# marking pass is drawn twice, each draw keeping one class (the others collapse to a point outside
+# the clip volume): class 0 with the unlimited marking shader, class 1 with the rule; class 2 is not
+# marked (the depth pass drew it: it still hides). Marking is a union, so draw order cannot matter.
+# The margin (1e-3 of r^2) is far above the rule's float error (view depth from the window depth:
+# 1e-5 of r^2 at the far plane), so the covered set is the per-fragment rule's (tests/test_quality.py
+# checks they are identical). Measured on llvmpipe, sphere: +78 % per frame -> +7 %.
+# The ID-buffer modes keep the rule on every fragment: splitting their one pass into three draws
+# changes which fragment wins an exact depth tie (13 faces on 20 ssiv edges), and a veto pass after
+# the unlimited ID pass (EQUAL depth, the winner clears its ID) cost more than it saved (+47 % vs +14 %).
+SPLIT_VERTEX_SHADER = """
+#version 430
+in vec3 in_position;
+in vec3 in_normal;
+in vec4 in_ball;
+uniform mat4 mvp;
+uniform vec3 eye;
+uniform float inv_cos2;
+uniform float gsd_ratio;
+uniform int keep;
+flat out float rho2;
+flat out float plane_d;
+invariant gl_Position;
+float ball(float d) {
+    float r2 = 3.0e38;
+    if (inv_cos2 > 0.0) r2 = d * d * inv_cos2;
+    if (gsd_ratio > 0.0) r2 = min(r2, gsd_ratio * d);
+    return r2;
+}
+void main() {
+    float d = abs(dot(in_position - eye, in_normal));
+    rho2 = ball(d);
+    plane_d = d;
+    float rc = ball(abs(dot(in_ball.xyz - eye, in_normal)));
+    float c = distance(in_ball.xyz, eye);
+    float hi = c + in_ball.w;
+    float lo = c - in_ball.w;
+    int cls = hi * hi <= 0.999 * rc ? 0 : ((lo > 0.0 && lo * lo >= 1.001 * rc) ? 2 : 1);
+    vec4 p = mvp * vec4(in_position, 1.0);
+    gl_Position = (keep & (1 << cls)) != 0 ? p : vec4(2.0, 2.0, 2.0, 1.0);
+}
+"""
 QUALITY_VERTEX_SHADER_330 = QUALITY_VERTEX_SHADER.replace("#version 430", "#version 330 core")
 QUALITY_ID_FRAGMENT_SHADER_330 = QUALITY_ID_FRAGMENT_SHADER.replace("#version 430", "#version 330 core")
 # Meshes with at most this many drawn pieces use the depth pre-pass (measured: sphere, 1344 pieces,
@@ -275,8 +341,11 @@ class RasterEngine:
         max_edge: float = 2.5,
         mode: str = "auto",
         cull_back: bool | None = None,
+        quality_split: bool = True,
     ) -> None:
-        """`cull_back` None: cull back faces when every body is closed and outward (closed_outward)."""
+        """`cull_back` None: cull back faces when every body is closed and outward (closed_outward).
+        `quality_split` False applies the quality rule on every fragment (the reference the split,
+        which gives the same covered sets faster, is tested against)."""
         from mocpp_app.geometry.distance import bisect_to_size
         from mocpp_app.geometry.structure import closed_outward
 
@@ -317,6 +386,7 @@ class RasterEngine:
 
         self._vbo = self.ctx.buffer(sorted_tri.astype("f4").tobytes())
         self._sorted_faces = (np.asarray(vertices, dtype=np.float64), np.asarray(faces), parent[order])
+        self.quality_split = bool(quality_split)
         self._quality: dict[str, tuple] = {}  # the limited programs, made on first use
         # Readback: 16-bit IDs (half the bytes to read) while piece IDs + 1 fit, else 32-bit.
         self._id_dtype = "u2" if self.n_pieces < 0xFFFF else "u4"
@@ -337,48 +407,94 @@ class RasterEngine:
         prog = self.ctx.program(vertex_shader=vertex_shader, fragment_shader=fragment_shader)
         return prog, self.ctx.vertex_array(prog, [(self._vbo, "3f", "in_position")])
 
+    def _quality_attributes(self):
+        """Per-vertex buffers the limited programs read (made on first use): each piece's unit face
+        normal, and its bounding ball (centre, radius) for the split."""
+        if "attributes" not in self._quality:
+            vertices, faces, face_of = self._sorted_faces
+            tri = vertices[faces[face_of]]
+            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+            pieces = np.frombuffer(self._vbo.read(), dtype="f4").reshape(-1, 3, 3).astype(np.float64)
+            centre = pieces.mean(axis=1)
+            radius = np.linalg.norm(pieces - centre[:, None, :], axis=2).max(axis=1)
+            ball = np.c_[centre, radius * (1.0 + 1e-6) + 1e-6]  # float32 rounding stays inside
+            self._quality["attributes"] = tuple(
+                self.ctx.buffer(np.repeat(a, 3, axis=0).astype("f4").tobytes()) for a in (n, ball)
+            )
+        return self._quality["attributes"]
+
     def _quality_program(self, kind: str):
-        """A limited program (made on first use, with the per-vertex face normals it reads): "id" for
-        single/culled/readback, "mark" for prepass and best_gsd."""
-        if kind not in self._quality:
-            if "normals" not in self._quality:
-                vertices, faces, face_of = self._sorted_faces
-                tri = vertices[faces[face_of]]
-                n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-                n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-                self._quality["normals"] = (self.ctx.buffer(np.repeat(n, 3, axis=0).astype("f4").tobytes()),)
-            nbo = self._quality["normals"][0]
-            if kind == "id" and self.mode == "readback":
+        """A limited program, made on first use: "id" (single, culled, readback) and "mark" (prepass)
+        apply the rule on every fragment, "gsd" is best_gsd's marking pass; "split-mark" is the
+        prepass's pair of programs for classes 0 and 1 (see SPLIT_VERTEX_SHADER)."""
+        if kind in self._quality:
+            return self._quality[kind]
+        nbo, bbo = self._quality_attributes()
+        legacy = self.mode == "readback"
+        if kind.startswith("split-"):
+            # (fragment shader, the classes it draws as a bit mask): class 2 is never marked
+            shaders = ((MARK_FRAGMENT_SHADER, 0b001), (COUNT_MARK_FRAGMENT_SHADER, 0b010))
+            out = []
+            for fs, keep in shaders:
+                prog = self.ctx.program(vertex_shader=SPLIT_VERTEX_SHADER, fragment_shader=fs)
+                prog["keep"].value = keep
+                attrs = [(self._vbo, "3f", "in_position"), (nbo, "3f", "in_normal"), (bbo, "4f", "in_ball")]
+                out.append((prog, self.ctx.vertex_array(prog, attrs)))
+            self._quality[kind] = out
+        else:
+            fs = {"id": QUALITY_ID_FRAGMENT_SHADER, "mark": COUNT_MARK_FRAGMENT_SHADER}.get(
+                kind, QUALITY_MARK_FRAGMENT_SHADER
+            )
+            vs = QUALITY_VERTEX_SHADER
+            if legacy:
                 vs, fs = QUALITY_VERTEX_SHADER_330, QUALITY_ID_FRAGMENT_SHADER_330
-            else:
-                vs, fs = (
-                    QUALITY_VERTEX_SHADER,
-                    (QUALITY_ID_FRAGMENT_SHADER if kind == "id" else QUALITY_MARK_FRAGMENT_SHADER),
-                )
             prog = self.ctx.program(vertex_shader=vs, fragment_shader=fs)
             vao = self.ctx.vertex_array(prog, [(self._vbo, "3f", "in_position"), (nbo, "3f", "in_normal")])
             self._quality[kind] = (prog, vao)
-            if kind == "mark" and not hasattr(self, "_depth"):
-                self._depth = self._program(DEPTH_FRAGMENT_SHADER)
+        if kind in ("mark", "gsd", "split-mark") and not hasattr(self, "_depth"):
+            self._depth = self._program(DEPTH_FRAGMENT_SHADER)
         return self._quality[kind]
 
+    def _limited_programs(self, group: CameraViews) -> list:
+        """The programs that draw (or mark) a limited frame, in order, with the group's uniforms set."""
+        marking = self.mode == "prepass"
+        if self.quality_split and marking:
+            programs = self._quality_program("split-mark")
+        else:
+            programs = [self._quality_program("mark" if marking else "id")]
+        for program in programs:
+            self._set_quality(program, group)
+        return programs
+
     @staticmethod
-    def _set_quality(program, views: CameraViews, k: int, want_gsd: bool = False) -> None:
+    def _set_quality(program, views: CameraViews, want_gsd: bool = False) -> None:
+        """The uniforms of a limited program that stay the same for every pose of `views` (the eye is
+        set per frame)."""
         prog = program[0]
         max_inc, max_gsd = views.limits
         scale = 1000.0 * views.camera.pixel_angle
-        prog["eye"].value = tuple(float(v) for v in views.eyes[k])
-        prog["inv_cos2"].value = float(np.cos(np.radians(max_inc))) ** -2 if max_inc > 0 else 0.0
-        prog["gsd_ratio"].value = float(max_gsd) / scale
         w, h = views.camera.size
         t = (views.camera.tan_half_fov, views.camera.tan_half_v)
-        prog["pix_tan"].value = (2.0 * t[0] / w, 2.0 * t[1] / h)
-        prog["tan_half"].value = t
         n, f = views.camera.near, views.camera.far
-        prog["depth_k"].value = (n * f, f, f - n)  # view depth from window depth: n f / (f - z (f - n))
-        if "want_gsd" in prog:
-            prog["gsd_scale"].value = scale
-            prog["want_gsd"].value = int(want_gsd)
+        values = {
+            "inv_cos2": float(np.cos(np.radians(max_inc))) ** -2 if max_inc > 0 else 0.0,
+            "gsd_ratio": float(max_gsd) / scale,
+            "pix_tan": (2.0 * t[0] / w, 2.0 * t[1] / h),
+            "tan_half": t,
+            "depth_k": (n * f, f, f - n),  # view depth from window depth: n f / (f - z (f - n))
+            "gsd_scale": scale,
+            "want_gsd": int(want_gsd),
+        }
+        for name, value in values.items():
+            if name in prog:
+                prog[name].value = value
+
+    @staticmethod
+    def _set_eye(programs, eye: np.ndarray) -> None:
+        value = tuple(float(v) for v in eye)
+        for prog, _ in programs:
+            prog["eye"].value = value
 
     def _target(self, size: int | tuple[int, int]):
         """Depth (and ID) targets of an image `size` (width, height), or n for n x n."""
@@ -447,25 +563,23 @@ class RasterEngine:
             proj = perspective(cam.tan_half_fov, cam.near, cam.far, cam.tan_half_v)
             in_view, rects = self._cull(group)
             if group.limited:
-                id_prog = self._quality_program("id" if self.mode != "prepass" else "mark")
-                marking = id_prog
+                programs = self._limited_programs(group)
             else:
-                id_prog = getattr(self, "_id", None)
-                marking = getattr(self, "_marking", None)
+                programs = [self._marking if self.mode == "prepass" else self._id]
             for k, mvp, runs in self._frames(group, proj, in_view):
                 fbo.use()
                 self._bits.bind_to_storage_buffer(1)
                 if group.limited:
-                    self._set_quality(id_prog, group, k)
+                    self._set_eye(programs, group.eyes[k])
                 if self.mode == "prepass":
                     fbo.clear(depth=1.0)
                     self._draw(self._depth, mvp, runs, self._passes)
                     ctx.depth_func = "=="
-                    self._draw(marking, mvp, runs, self._passes)
+                    self._draw_all(programs, mvp, runs)
                     ctx.depth_func = "<"
                 else:
                     fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
-                    self._draw(id_prog, mvp, runs, self._passes)
+                    self._draw_all(programs, mvp, runs)
                     ids.bind_to_image(0, read=True, write=False)
                     x0, y0, x1, y1 = (int(c) for c in rects[k])
                     self._mark["origin"].value = (x0, y0)
@@ -490,7 +604,7 @@ class RasterEngine:
             _, fbo = self._target(cam.size)
             proj = perspective(cam.tan_half_fov, cam.near, cam.far, cam.tan_half_v)
             in_view, rects = self._cull(group)
-            id_prog = self._quality_program("id") if group.limited else self._id
+            programs = self._limited_programs(group) if group.limited else [self._id]
             for k, mvp, runs in self._frames(group, proj, in_view):
                 x0, y0, x1, y1 = (int(c) for c in rects[k])
                 if x1 <= x0 or y1 <= y0:
@@ -498,8 +612,8 @@ class RasterEngine:
                 fbo.use()
                 fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
                 if group.limited:
-                    self._set_quality(id_prog, group, k)
-                self._draw(id_prog, mvp, runs, self._passes)
+                    self._set_eye(programs, group.eyes[k])
+                self._draw_all(programs, mvp, runs)
                 raw = fbo.read(viewport=(x0, y0, x1 - x0, y1 - y0), components=1, dtype=self._id_dtype)
                 image = np.frombuffer(raw, dtype=self._id_dtype)  # native order, as GL writes
                 # Only where the ID changes along the rows (as the compute scan): 4x fewer stores.
@@ -519,7 +633,7 @@ class RasterEngine:
         import moderngl
 
         ctx = self.ctx
-        mark = self._quality_program("mark")
+        mark = self._quality_program("gsd")
         best = ctx.buffer(np.full(self.n_pieces + 1, 0x7F800000, dtype="<u4").tobytes())  # +inf bits
         passes = FRONT_ONLY if self.cull_back else BOTH_SIDES
         self._bits.clear()
@@ -529,11 +643,12 @@ class RasterEngine:
             _, fbo = self._depth_target(cam.size)
             proj = perspective(cam.tan_half_fov, cam.near, cam.far, cam.tan_half_v)
             in_view, _ = self._cull(group)
+            self._set_quality(mark, group, want_gsd=True)
             for k, mvp, runs in self._frames(group, proj, in_view):
                 fbo.use()
                 self._bits.bind_to_storage_buffer(1)
                 best.bind_to_storage_buffer(2)
-                self._set_quality(mark, group, k, want_gsd=True)
+                self._set_eye([mark], group.eyes[k])
                 fbo.clear(depth=1.0)
                 self._draw(self._depth, mvp, runs, passes)
                 ctx.depth_func = "=="
@@ -545,6 +660,15 @@ class RasterEngine:
         out = np.full(self.n_faces, np.inf)
         np.minimum.at(out, self.face_of_piece, per_piece.astype(np.float64))
         return out
+
+    def _draw_all(self, programs, mvp: bytes, runs) -> None:
+        """Each side's pass with every program in turn (one, or the split's classes)."""
+        if len(programs) == 1:
+            self._draw(programs[0], mvp, runs, self._passes)
+            return
+        for side in self._passes:
+            for program in programs:
+                self._draw(program, mvp, runs, (side,))
 
     def _draw(self, program, mvp: bytes, runs, sides) -> None:
         """Draw the chunk runs once per (culled side, polygon offset); side None culls nothing."""

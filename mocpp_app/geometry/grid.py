@@ -80,10 +80,11 @@ def lattice_box(structure: Structure, settings: ModelSettings) -> tuple[np.ndarr
     if not (np.isfinite(volume) and volume > 0):
         raise MocppError(f"the padded box ({box} m) has no volume: the mesh is flat; give --pad > 0")
     spacing = float(np.cbrt(volume / settings.volume_scaling))
-    if spacing > MAX_SPACING_FARS * settings.far:
+    far = settings.camera_far  # the rig's largest far plane (--cameras), else --far
+    if spacing > MAX_SPACING_FARS * far:
         raise MocppError(
             f"grid spacing {spacing:.4g} m is over {MAX_SPACING_FARS:g} times the far plane"
-            f" ({settings.far:g} m) for a structure {structure.longest_side:.4g} m long: if the mesh is"
+            f" ({far:g} m) for a structure {structure.longest_side:.4g} m long: if the mesh is"
             " not in metres give --units (e.g. mm); else raise --volume-scaling or --far"
         )
     shape = tuple(int(np.floor((hi[k] - lo[k]) / spacing + 1e-9)) + 1 for k in range(3))
@@ -99,13 +100,15 @@ def lattice_box(structure: Structure, settings: ModelSettings) -> tuple[np.ndarr
 def build_grid(structure: Structure, settings: ModelSettings, distance: MeshDistance) -> CandidateGrid:
     """Lattice over the box padded by `pad` in x, y and on top (never below the base), spaced so about
     `volume_scaling` cells fill it; points within `buffer` of the mesh or enclosed by it are removed,
-    and (if `drop_far_points`) so are points with no geometry within the far plane."""
+    and (if `drop_far_points`) so are points with no geometry within the far plane (the largest
+    far of the cameras: a rig's own, else --far)."""
     lo, spacing, shape = lattice_box(structure, settings)
     cells = np.indices(shape).reshape(3, -1).T
     points = lo + spacing * cells
     keep = distance.points_clear(points, settings.buffer)
     if settings.drop_far_points:
-        keep &= distance.nearest(points, settings.far) <= settings.far
+        far = settings.camera_far
+        keep &= distance.nearest(points, far) <= far
     keep[keep] &= ~enclosed(structure, points[keep])
     return CandidateGrid(points[keep], cells[keep], lo, spacing, shape)  # type: ignore[arg-type]
 
