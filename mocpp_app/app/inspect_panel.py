@@ -39,9 +39,19 @@ class InspectPanel:
         self._select_lock = threading.Lock()
         self.last_selection_ms: float | None = None
         self.drawn_seq = 0  # the selection whose plan, flight and colouring are all set up (tests)
-        self.step_slider = gui.add_slider("front plan", min=0, max=1, step=1, initial_value=0)
+        # Counted from 1, as the text says it ("front plan k of n"); ids are the run file's own.
+        self.step_slider = gui.add_slider(
+            "front plan",
+            min=1,
+            max=2,
+            step=1,
+            initial_value=1,
+            hint="the shown run's front, by energy from the cheapest (1); the arrow keys step too",
+        )
         self.step_slider.on_update(self._on_slider)
-        steps = gui.add_button_group("step", ["◀ lower energy", "higher energy ▶"])
+        steps = gui.add_button_group(
+            "step", ["◀ lower energy", "higher energy ▶"], hint="the next front plan by energy"
+        )
         steps.on_click(
             lambda e: self.submit_select(lambda: self.state.step(-1 if "◀" in e.target.value else 1))
         )
@@ -132,7 +142,7 @@ class InspectPanel:
     def _on_slider(self, event: Any) -> None:
         if getattr(event, "client", None) is None:
             return  # moved by the publisher to follow the selection
-        index = int(self.step_slider.value)
+        index = int(self.step_slider.value) - 1
         self.submit_select(lambda: self.state.select_index(index))
 
     def submit_select(self, choose: Callable[[], Selection | None], t0: float | None = None) -> None:
@@ -268,12 +278,12 @@ class InspectPanel:
         with self.state.lock:
             sel = self.state.selection
         n = max(len(uids), 2)
-        if self.step_slider.max != n - 1:
-            self.step_slider.max = n - 1
+        if self.step_slider.max != n:
+            self.step_slider.max = n
         if sel is not None and entry is not None and sel.run_key == entry.key and sel.uid in uids:
-            idx = uids.index(sel.uid)
-            if self.step_slider.value != idx:
-                self.step_slider.value = idx
+            pos = uids.index(sel.uid) + 1
+            if self.step_slider.value != pos:
+                self.step_slider.value = pos
 
     def refresh_text(self, force: bool = False) -> None:
         """Re-say the shown plan when its name changed (its run ended: it got its id, or is gone)."""
@@ -289,8 +299,11 @@ class InspectPanel:
     def _text(self, sel: Selection) -> str:
         p = sel.plan
         where = " (live front)" if sel.live else (" (on the front)" if p.get("nondominated") else "")
+        entry, uids = self.state.front_uids()
+        on = entry is not None and sel.run_key == entry.key and sel.uid in uids
+        place = f"front plan {uids.index(sel.uid) + 1} of {len(uids)}: " if on else ""
         lines = [
-            f"**{sel.name}** of `{sel.run_key}`{where}",
+            f"{place}**{sel.name}** of `{sel.run_key}`{where}",
             f"coverage score **{p['coverage_score']:.4f}** (covered {100 * (1 - p['coverage_score']):.1f} %)"
             f" · energy **{p['energy']:.2f}** · collisions {p['collisions']}"
             f" · {len(p['waypoints'])} waypoints",

@@ -78,8 +78,17 @@ class Workbench:
         token: str | None = "auto",
         max_upload_bytes: int = MAX_UPLOAD_BYTES,
         strict_port: bool = False,
+        decimate: int | None = None,
+        no_decimate: bool = False,
     ) -> None:
-        self.state = WorkbenchState(SessionStore(sessions), settings, engine=engine, workers=workers)
+        self.state = WorkbenchState(
+            SessionStore(sessions),
+            settings,
+            engine=engine,
+            workers=workers,
+            decimate=decimate,
+            no_decimate=no_decimate,
+        )
         self.meshes = MeshStore(sessions, max_upload_bytes)
         self.max_upload_bytes = int(max_upload_bytes)
         # A bad --structure fails before the server starts; a Structure comes read already (units).
@@ -312,6 +321,8 @@ def serve(
     workers: int = 1,
     token: str | None = "auto",
     announce: Callable[[str], None] | None = None,
+    decimate: int | None = None,
+    no_decimate: bool = False,
 ) -> int:
     """Run the workbench until SIGINT (exit code 130), SIGTERM or SIGHUP (0): runs are stopped and
     their files written, worker pools closed. `announce(url)` is told the address actually bound."""
@@ -338,6 +349,8 @@ def serve(
             verbose=False,
             token=token,
             strict_port=True,
+            decimate=decimate,
+            no_decimate=no_decimate,
         )
         try:
             (announce or (lambda u: print(u, file=sys.stderr)))(bench.url())

@@ -61,5 +61,15 @@ def run(args) -> int:
 
     token = None if args.no_token else "auto"
     return serve(
-        structure, args.host, args.port, args.sessions, settings, args.engine, workers, token, announce
+        structure,
+        args.host,
+        args.port,
+        args.sessions,
+        settings,
+        args.engine,
+        workers,
+        token,
+        announce,
+        decimate=args.decimate,
+        no_decimate=args.no_decimate,
     )
