@@ -99,7 +99,7 @@ def blocked_cells(problem) -> np.ndarray:
     if not problem.settings.drop_far_points:
         return removed
     flat = grid.lattice_positions().reshape(-1, 3)
-    far = (problem.distance.nearest(flat, reach=problem.settings.far) > problem.settings.far).reshape(
+    far = (problem.distance.nearest(flat, reach=problem.settings.camera_far) > problem.settings.camera_far).reshape(
         grid.shape
     )
     return removed & ~far
