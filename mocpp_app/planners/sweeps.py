@@ -99,9 +99,9 @@ def blocked_cells(problem) -> np.ndarray:
     if not problem.settings.drop_far_points:
         return removed
     flat = grid.lattice_positions().reshape(-1, 3)
-    far = (problem.distance.nearest(flat, reach=problem.settings.camera_far) > problem.settings.camera_far).reshape(
-        grid.shape
-    )
+    far = (
+        problem.distance.nearest(flat, reach=problem.settings.camera_far) > problem.settings.camera_far
+    ).reshape(grid.shape)
     return removed & ~far
 
 
