@@ -78,7 +78,7 @@ PARAM_WORDS: dict[str, tuple[str, str]] = {
     "batch": ("samples computed together", ""),
     "turn_cost": ("turn cost estimate", "× w_rot"),
     "shortcut": ("drop redundant waypoints", ""),
-    "ip_time_limit": ("integer program time limit", "s"),
+    "ip_time_limit": ("integer program time limit", "CPU s"),
     "ip_max_nodes": ("integer program node limit", "0 = no limit"),
     "reachable": ("aim at reachable coverage", ""),
     "parallel": ("parallel processes", "0 = one per core"),

@@ -305,7 +305,7 @@ class Roadmap:
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         dist = self.rng.uniform(
             settings.safety_buffer + 0.3,
-            max(settings.safety_buffer + 0.6, 0.6 * settings.far),
+            max(settings.safety_buffer + 0.6, 0.6 * settings.camera_far),
             size=(tries, 1),
         )
         cand = c[None] + dist * d
