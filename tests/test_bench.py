@@ -36,7 +36,7 @@ def test_bench_plan_prints_its_figures(extra, operators, capsys):
     rc = main([*args, "--quiet", *extra])
     assert rc == 0
     lines = dict(line.split(" ", 1) for line in capsys.readouterr().out.strip().splitlines())
-    assert lines["planner"].endswith(operators)
+    assert f" {operators} refine " in lines["planner"] + " "
     assert float(lines["wall_s"]) > 0 and lines["host_cpu"].startswith(("busy", "unknown"))
     assert int(lines["real_evaluations"]) >= 40  # the first population is evaluated in full
     frames = int(lines["frames_rendered"].split()[0])
