@@ -3,6 +3,13 @@ time away ("steal"), and a run that was slow for that reason should say so next 
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 PROC_STAT = Path("/proc/stat")
@@ -29,3 +36,50 @@ def cpu_share_line(start: list[int] | None, end: list[int] | None) -> str:
     steal = d[7]
     busy = total - idle - steal
     return f"host_cpu busy {busy / total:.0%} idle {idle / total:.0%} steal {steal / total:.0%}"
+
+
+@dataclass
+class ChildRun:
+    """What a benchmark's fresh child process did: exit code, wall seconds, peak RSS (its own, from
+    wait4), whether the timeout killed it, its stdout and the last non-empty line of its stderr."""
+
+    returncode: int
+    seconds: float
+    peak_rss_mb: float
+    timed_out: bool
+    stdout: str
+    last_error: str
+
+
+def run_child(
+    command: list[str],
+    timeout: float,
+    env: dict[str, str] | None = None,
+    preexec_fn: Callable[[], None] | None = None,
+) -> ChildRun:
+    """Run `command` in its own session, killing its whole group at `timeout` seconds; the peak RSS is
+    the child's own (a fresh process, so a benchmark's figure is not the parent's high-water mark)."""
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(
+            command, stdout=out, stderr=err, env=env, preexec_fn=preexec_fn, start_new_session=True
+        )
+        timed_out = False
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.perf_counter() - t0 > timeout:
+                os.killpg(proc.pid, signal.SIGKILL)
+                timed_out = True
+                pid, status, usage = os.wait4(proc.pid, 0)
+                break
+            time.sleep(0.05)
+        seconds = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
+        stdout, stderr = out.read().decode(errors="replace"), err.read().decode(errors="replace")
+    lines = [x for x in stderr.strip().splitlines() if x.strip()]
+    last = lines[-1][:300] if lines else ""
+    return ChildRun(proc.returncode, seconds, usage.ru_maxrss / 1024.0, timed_out, stdout, last)

@@ -20,8 +20,6 @@ from __future__ import annotations
 import importlib.util
 import os
 import resource
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -29,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mocpp_app.bench._host import cpu_share_line, cpu_times
+from mocpp_app.bench._host import cpu_share_line, cpu_times, run_child
 from mocpp_app.commands.common import add_settings_options, finite_float, int_at_least, settings_from_args
 from mocpp_app.errors import MocppError
 
@@ -114,34 +112,15 @@ print(f"{t1 - t0:.2f} {time.perf_counter() - t1:.2f} {n}")
 
 
 def _child(argv: list[str], timeout: float) -> dict:
-    """A fresh Python process: exit status, seconds, its peak RSS (wait4), stdout, last stderr line."""
-    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, *argv], stdout=out, stderr=err, start_new_session=True)
-        timed_out = False
-        while True:
-            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                break
-            if time.perf_counter() - t0 > timeout:
-                os.killpg(proc.pid, signal.SIGKILL)
-                timed_out = True
-                pid, status, usage = os.wait4(proc.pid, 0)
-                break
-            time.sleep(0.05)
-        seconds = time.perf_counter() - t0
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        out.seek(0)
-        err.seek(0)
-        stdout, stderr = out.read().decode(errors="replace"), err.read().decode(errors="replace")
-    lines = [x for x in stderr.strip().splitlines() if x.strip()]
-    if timed_out:
+    """A fresh Python process: seconds, its peak RSS, stdout, and what went wrong if it did."""
+    r = run_child([sys.executable, *argv], timeout)
+    if r.timed_out:
         outcome = f"killed at the {timeout:g} s timeout"
-    elif proc.returncode != 0:
-        outcome = f"exit {proc.returncode}: {lines[-1][:300] if lines else ''}"
+    elif r.returncode != 0:
+        outcome = f"exit {r.returncode}: {r.last_error}"
     else:
         outcome = ""
-    return {"seconds": seconds, "peak_mb": usage.ru_maxrss / 1024.0, "stdout": stdout, "failed": outcome}
+    return {"seconds": r.seconds, "peak_mb": r.peak_rss_mb, "stdout": r.stdout, "failed": outcome}
 
 
 def _gb(mb: float) -> str:

@@ -14,17 +14,14 @@ import contextlib
 import json
 import os
 import resource
-import signal
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
-from mocpp_app.bench._host import cpu_share_line, cpu_times
+from mocpp_app.bench._host import cpu_share_line, cpu_times, run_child
 from mocpp_app.commands.common import finite_float
 
 
@@ -91,43 +88,17 @@ def run_case(argv: list[str], timeout: float, memory_bytes: int, code: str | Non
     def limit() -> None:
         resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
 
-    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen(
-            [*command, "grid", "--quiet", *argv],
-            stdout=out,
-            stderr=err,
-            env=env,
-            preexec_fn=limit,
-            start_new_session=True,
-        )
-        timed_out = False
-        while True:
-            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                break
-            if time.perf_counter() - t0 > timeout:
-                os.killpg(proc.pid, signal.SIGKILL)
-                timed_out = True
-                pid, status, usage = os.wait4(proc.pid, 0)
-                break
-            time.sleep(0.05)
-        seconds = time.perf_counter() - t0
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        out.seek(0)
-        err.seek(0)
-        stdout, stderr = out.read().decode(errors="replace"), err.read().decode(errors="replace")
-    lines = [x for x in stderr.strip().splitlines() if x.strip()]
+    r = run_child([*command, "grid", "--quiet", *argv], timeout, env=env, preexec_fn=limit)
     count = None
     with contextlib.suppress(ValueError, KeyError, TypeError):
-        count = json.loads(stdout)["count"]
+        count = json.loads(r.stdout)["count"]
     return {
-        "exit": proc.returncode,
-        "timed_out": timed_out,
-        "seconds": seconds,
-        "peak_rss_mb": usage.ru_maxrss / 1024.0,
+        "exit": r.returncode,
+        "timed_out": r.timed_out,
+        "seconds": r.seconds,
+        "peak_rss_mb": r.peak_rss_mb,
         "count": count,
-        "last_error": lines[-1][:300] if lines else "",
+        "last_error": r.last_error,
     }
 
 
