@@ -81,8 +81,10 @@ def bench(tmp_path_factory):
     wb.stop()
 
 
-@pytest.fixture(scope="module")
-def page(bench, tmp_path_factory):
+@contextlib.contextmanager
+def chromium_page(tmp_path_factory, timeout_ms: int = 90000, **context):
+    """A page of a fresh headless Debian Chromium (its own profile, 1400x900 unless `context` says
+    otherwise), closed on exit. Software WebGL on a shared, busy CI machine is slow: long timeouts."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
@@ -91,14 +93,21 @@ def page(bench, tmp_path_factory):
             executable_path=CHROMIUM,
             headless=True,
             args=FLAGS,
-            accept_downloads=True,
-            viewport={"width": 1400, "height": 900},
+            **{"viewport": {"width": 1400, "height": 900}, **context},
         )
-        pg = ctx.new_page()
-        pg.set_default_timeout(90000)  # software WebGL on a shared, busy CI machine is slow
+        try:
+            pg = ctx.new_page()
+            pg.set_default_timeout(timeout_ms)
+            yield pg
+        finally:
+            ctx.close()
+
+
+@pytest.fixture(scope="module")
+def page(bench, tmp_path_factory):
+    with chromium_page(tmp_path_factory, accept_downloads=True) as pg:
         open_page(pg, bench)
         yield pg
-        ctx.close()
 
 
 def open_page(pg, bench) -> None:

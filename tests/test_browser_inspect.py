@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 from conftest import start_workbench, wait
-from test_browser import CHROMIUM, FLAGS, SHOTS, canvas_pixels, dismiss_notifications
+from test_browser import CHROMIUM, SHOTS, canvas_pixels, chromium_page, dismiss_notifications
 
 pytestmark = pytest.mark.browser
 
@@ -63,24 +63,12 @@ def bench(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(bench, tmp_path_factory):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        ctx = pw.chromium.launch_persistent_context(
-            user_data_dir=str(tmp_path_factory.mktemp("chromium")),
-            executable_path=CHROMIUM,
-            headless=True,
-            args=FLAGS,
-            viewport={"width": 1400, "height": 900},
-        )
-        pg = ctx.new_page()
-        pg.set_default_timeout(60000)
+    with chromium_page(tmp_path_factory, timeout_ms=60000) as pg:
         pg.goto(bench.url())
         pg.wait_for_selector("canvas")
         pg.get_by_text("waypoints", exact=False).first.wait_for()
         time.sleep(1.0)  # let the software renderer draw the mesh
         yield pg
-        ctx.close()
 
 
 def shown_seq(bench) -> int:

@@ -17,7 +17,7 @@ import time
 
 import pytest
 from conftest import start_workbench, wait
-from test_browser import FLAGS
+from test_browser import chromium_page
 
 pytestmark = pytest.mark.browser
 
@@ -56,23 +56,11 @@ def bench(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(bench, tmp_path_factory):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        ctx = pw.chromium.launch_persistent_context(
-            user_data_dir=str(tmp_path_factory.mktemp("chromium")),
-            executable_path=CHROMIUM,
-            headless=True,
-            args=FLAGS,
-            viewport={"width": 1400, "height": 900},
-        )
-        pg = ctx.new_page()
-        pg.set_default_timeout(60000)
+    with chromium_page(tmp_path_factory, timeout_ms=60000) as pg:
         pg.goto(bench.url())
         pg.wait_for_selector("canvas")
         pg.get_by_text("waypoints", exact=False).first.wait_for()
         yield pg
-        ctx.close()
 
 
 def tooltip_of(pg, label: str, expect: str) -> str:
