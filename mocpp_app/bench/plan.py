@@ -23,6 +23,9 @@ from mocpp_app.commands.common import (
 )
 from mocpp_app.planners.operators import MUTATIONS
 
+# Coverage-score levels at which the bench says the cheapest plan's energy.
+ENERGY_LEVELS = (0.02, 0.05, 0.1, 0.2, 0.5)
+
 
 def register(bsub) -> None:
     p = bsub.add_parser("plan", help="full seeded NSGA-II at paper parameters: time, evaluations, edges, HV")
@@ -123,6 +126,9 @@ def run(args) -> int:
         f"circling_hypervolume {hv_circ:.4f}",
         f"hypervolume_ratio {doc['hypervolume'] / hv_circ if hv_circ else float('nan'):.4f}",
         f"best_energy_coverage_score_le_{NEAR_COMPLETE_SCORE} {best:.2f} (circling {best_circ:.2f})",
+        # what a level of coverage costs (e.g. the same structure under two quality limits)
+        "best_energy_at_coverage_score_le "
+        + " ".join(f"{s:g}:{near_complete_energy(result.objectives(), s):.2f}" for s in ENERGY_LEVELS),
     ]
     refined = result.extra.get("refined") or []
     if refined:
