@@ -37,12 +37,17 @@ def test_plan_writes_a_run_file_whose_scores_equal_evaluate(tmp_path, capsys):
     assert any(p["nondominated"] for p in run["plans"])
     problem = InspectionProblem(load_structure("sphere"), ModelSettings(resolution=64), engine="raster")
     try:
+        refined = {r["plan"] for r in run["extra"].get("refined", [])}
         for p in run["plans"]:
-            by_ids = problem.evaluate(p["waypoint_ids"])
             by_pos = problem.evaluate(p["waypoints"])
+            assert by_pos.energy == pytest.approx(p["energy"], abs=1e-3)
+            if p["waypoint_ids"] is None:  # a refined plan leaves the lattice: positions only
+                assert p["id"] in refined
+                assert by_pos.coverage_score == pytest.approx(p["coverage_score"], abs=1e-6)
+                continue
+            by_ids = problem.evaluate(p["waypoint_ids"])
             assert by_ids.coverage_score == pytest.approx(p["coverage_score"], abs=1e-6)
             assert by_ids.energy == pytest.approx(p["energy"], abs=1e-5)
-            assert by_pos.energy == pytest.approx(p["energy"], abs=1e-3)
             assert len(p["yaw_deg"]) == len(p["waypoints"]) - 1
     finally:
         problem.close()

@@ -449,7 +449,8 @@ def test_workbench_stopped_leaves_no_process(tmp_path):
         assert len(workers_of(parent)) >= 2
         os.kill(proc.pid, sig)
     for sig, proc in benches.items():
-        stdout, stderr = proc.communicate(timeout=60)
+        # A loaded CI host (two workbenches, four workers, other tests) once needed over 60 s here.
+        stdout, stderr = proc.communicate(timeout=180)
         assert "run started" in stdout, (sig.name, stderr)
         assert_all_gone(trees[sig], timeout=5)
     assert benches[signal.SIGKILL].returncode == -signal.SIGKILL

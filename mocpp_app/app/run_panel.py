@@ -34,7 +34,8 @@ class RunPanel:
         self._stop_key: str | None = None
         planners = self.state.planners()
         # The dropdown shows the operator's names; what reaches the planner is the registered name.
-        self.planner_names = {planner_label(n, cls): n for n, cls in planners.items()}
+        # Ordered by registered name, so the page does not depend on which module was imported first.
+        self.planner_names = {planner_label(n, cls): n for n, cls in sorted(planners.items())}
         labels = list(self.planner_names) or ["(none)"]
         self.planner_dd = gui.add_dropdown(
             "planner",
