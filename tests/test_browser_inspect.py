@@ -94,7 +94,7 @@ def test_play_moves_the_vehicle_with_its_cameras(page, bench):
     assert track is not None and len(track) >= 3
     # the slider's positions are the engine's snapshot poses of the shown plan
     cams = bench.state.problem.settings.cameras()
-    assert len(track.cameras) == len(cams) and ip.playback.scrub.max == len(track) - 1
+    assert len(track.cameras) == len(cams) and ip.playback.scrub.max == max(len(track), 2)
     wait(lambda: bench.scene.vehicle_position is not None, timeout=10)
     start = bench.scene.vehicle_position.copy()
     assert np.allclose(start, track.eyes[0])

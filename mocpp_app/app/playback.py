@@ -46,12 +46,13 @@ class Playback:
         self.play_btn.on_click(self._on_play)
         self.scrub = gui.add_slider(
             "snapshot",
-            min=0,
-            max=1,
+            min=1,
+            max=2,
             step=1,
-            initial_value=0,
+            initial_value=1,
             disabled=True,
-            hint="the snapshot poses the coverage engine renders, in flight order",
+            hint="the snapshot poses the coverage engine renders, in flight order, counted from 1 as "
+            "the text below says them",
         )
         self.scrub.on_update(self._on_scrub)
         self.md = gui.add_markdown("", visible=False)
@@ -75,8 +76,8 @@ class Playback:
         with self._lock:
             self._track, self._size, self._s, self._index = track, float(size), 0.0, -1
         n = len(track)
-        self.scrub.max = max(n - 1, 1)
-        self.scrub.value = 0
+        self.scrub.max = max(n, 2)
+        self.scrub.value = 1
         self.scrub.disabled = False
         self.play_btn.disabled = False
         self._set_label(False)
@@ -135,7 +136,7 @@ class Playback:
     def _on_scrub(self, event: object) -> None:
         if getattr(event, "client", None) is None:
             return  # moved by the play thread
-        self.seek(int(self.scrub.value))
+        self.seek(int(self.scrub.value) - 1)
 
     # -- the flight ---------------------------------------------------------------------------------------
     def _run(self, gen: int) -> None:
@@ -175,8 +176,8 @@ class Playback:
         lenses = [(np.radians(c.fov_v_deg), c.size[0] / c.size[1]) for c in track.cameras]
         self.scene.show_vehicle(pos, quats, lenses, size)
         if changed:
-            if int(self.scrub.value) != i:
-                self.scrub.value = i
+            if int(self.scrub.value) != i + 1:
+                self.scrub.value = i + 1
             self.md.content = (
                 f"snapshot {i + 1} of {len(track)} · edge {int(track.edge[i]) + 1} · "
                 f"{float(track.arc[i]):.1f} of {track.length:.1f} m flown · "
