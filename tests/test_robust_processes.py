@@ -408,9 +408,14 @@ def test_plan_stopped_by_any_signal_leaves_no_process(tmp_path):
 # -- the workbench ---------------------------------------------------------------------------------
 BENCH_SCRIPT = textwrap.dedent(
     """
-    import sys, time
+    import faulthandler, signal, sys, time
     from mocpp_app.app.server import Workbench
     from mocpp_app.settings import ModelSettings
+
+    # As from a terminal, whatever dispositions the test process passed on (an ignored SIGINT is
+    # inherited across exec); SIGUSR1 dumps every thread's stack if the test sees a hang.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
 
     def main():
         bench = Workbench(structure="sphere", port=int(sys.argv[2]), sessions=sys.argv[1],
@@ -450,7 +455,14 @@ def test_workbench_stopped_leaves_no_process(tmp_path):
         os.kill(proc.pid, sig)
     for sig, proc in benches.items():
         # A loaded CI host (two workbenches, four workers, other tests) once needed over 60 s here.
-        stdout, stderr = proc.communicate(timeout=180)
+        try:
+            stdout, stderr = proc.communicate(timeout=180)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGUSR1)  # every thread's stack, to say where it hangs
+            time.sleep(2.0)
+            proc.kill()
+            stdout, stderr = proc.communicate(timeout=30)
+            pytest.fail(f"the {sig.name} workbench did not exit within 180 s; its threads:\n{stderr[-6000:]}")
         assert "run started" in stdout, (sig.name, stderr)
         assert_all_gone(trees[sig], timeout=5)
     assert benches[signal.SIGKILL].returncode == -signal.SIGKILL
