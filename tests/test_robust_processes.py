@@ -412,9 +412,10 @@ BENCH_SCRIPT = textwrap.dedent(
     from mocpp_app.app.server import Workbench
     from mocpp_app.settings import ModelSettings
 
-    # As from a terminal, whatever dispositions the test process passed on (an ignored SIGINT is
+    # As from a terminal, whatever the test process passed on (an ignored or blocked SIGINT is
     # inherited across exec); SIGUSR1 dumps every thread's stack if the test sees a hang.
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a blocked mask is inherited too
     faulthandler.register(signal.SIGUSR1, all_threads=True)
 
     def main():
