@@ -265,3 +265,34 @@ def test_plan_dask_refuses_an_unreachable_scheduler_in_one_line(tmp_path):
     )
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert "cannot connect to the Dask scheduler at tcp://127.0.0.1:9" in out.stderr
+
+
+def test_refinement_keeps_the_walk_closed_at_q0_and_its_coverage(box_problem):
+    """Each plan is its IP tour refined: still a closed walk from q0, coverage no worse, energy no
+    higher, and the refinement is recorded per plan; without `refine` the plan is the tour."""
+    result = run(box_problem, seed=2, f="0.6", refine_evaluations=60)
+    (plan,), (rep,) = result.plans, result.extra["per_f"]
+    assert result.params["refine"] and result.params["refine_evaluations"] == 60
+    assert np.allclose(plan.waypoints[[0, -1]], [rep["q0"], rep["q0"]], atol=1e-3)
+    assert plan.energy <= rep["tour_energy"] and rep["achieved_coverage"] >= rep["tour_coverage"] >= 0.6
+    assert plan.collisions == 0 and 0 < rep["refine"]["evaluations"] <= 60
+    assert result.extra["refined"] == [{"plan": 0, **rep["refine"]}]
+    ev = box_problem.evaluate(plan.waypoints)
+    assert ev.energy == pytest.approx(plan.energy) and ev.coverage_score == pytest.approx(plan.coverage_score)
+    plain = run(box_problem, seed=2, f="0.6", refine=False)
+    (prep,) = plain.extra["per_f"]
+    assert prep["refine"] is None and "refined" not in plain.extra
+    assert prep["tour_energy"] == rep["tour_energy"] == pytest.approx(plain.plans[0].energy, abs=1e-6)
+
+
+def test_closed_view_scores_the_interior_with_q0_at_both_ends(box_problem):
+    from mocpp_app.planners.sampling import ClosedAt
+
+    q0 = np.array([6.0, -3.0, 2.0])
+    inner = np.array([[6.0, 3.0, 2.0], [6.0, 3.0, 6.0]])
+    view = ClosedAt(box_problem, q0)
+    walk = view.close(inner)
+    assert np.allclose(walk, [q0, inner[0], inner[1], q0])
+    a, b = view.evaluate_many([inner])[0], box_problem.evaluate(walk)
+    assert a.energy == b.energy and a.coverage_score == b.coverage_score
+    assert view.settings is box_problem.settings

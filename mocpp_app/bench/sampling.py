@@ -9,6 +9,7 @@ guarantee check (achieved coverage >= f for every f, or f reported unreachable).
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 
@@ -53,6 +54,18 @@ def register(bsub) -> None:
     p.add_argument(
         "--ip-max-nodes", type=int_at_least(0), default=None, help="branch-and-bound nodes per CBC solve"
     )
+    p.add_argument(
+        "--refine",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="refine each plan with the local search (default: on)",
+    )
+    p.add_argument(
+        "--refine-evaluations",
+        type=int_at_least(0),
+        default=None,
+        help="candidate plans the refinement scores per start (default 400)",
+    )
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--out", help="also write the run file here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -79,6 +92,10 @@ def run(args) -> int:
         params["parallel"] = args.parallel
     if args.ip_max_nodes is not None:
         params["ip_max_nodes"] = args.ip_max_nodes
+    if args.refine is not None:
+        params["refine"] = args.refine
+    if args.refine_evaluations is not None:
+        params["refine_evaluations"] = args.refine_evaluations
     with problem_from_args(args) as problem:
         from mocpp_app.coverage.reachable import reachable
 
@@ -111,18 +128,22 @@ def run(args) -> int:
         )
         lines.append(f"reachable_coverage {reach:.4f} ({how} in {reach_s:.1f} s)")
         lines.append(
-            "start f reachable achieved energy waypoints sobol missing edges frames roadmap_V roadmap_E "
-            "ip_vars ip_cons ip_rows ip_cuts ip_optimal roadmap_s coverage_s ip_s cbc_s plan_s"
+            "start f reachable achieved energy tour_energy waypoints sobol missing edges frames roadmap_V "
+            "roadmap_E ip_vars ip_cons ip_rows ip_cuts ip_optimal roadmap_s coverage_s ip_s cbc_s "
+            "refine_evals refine_frames refine_s refine_coverage_s plan_s"
         )
         ok = True
         for r in result.extra["per_f"]:
+            refined = r["refine"] or {}
             lines.append(
                 f"{r['start']} {r['f']:.4f} {'yes' if r['reachable'] else 'NO'} {r['achieved_coverage']:.4f}"
-                f" {r['energy']:.2f} {r['waypoints']} {r['sobol_samples']} {r['missing_attempts']}"
-                f" {r['new_edge_evaluations']} {r['frames']} {r['roadmap_vertices']} {r['roadmap_edges']}"
-                f" {r['ip_variables']} {r['ip_constraints']} {r['ip_cover_rows']} {r['ip_cuts']}"
-                f" {'yes' if r['ip_optimal'] else 'reused' if r['ip_reused'] else 'no'} {r['roadmap_s']:.1f}"
-                f" {r['coverage_s']:.1f} {r['ip_s']:.1f} {r['ip_cbc_s']:.1f} {r['solve_s']:.1f}"
+                f" {r['energy']:.2f} {r['tour_energy']:.2f} {r['waypoints']} {r['sobol_samples']}"
+                f" {r['missing_attempts']} {r['new_edge_evaluations']} {r['frames']} {r['roadmap_vertices']}"
+                f" {r['roadmap_edges']} {r['ip_variables']} {r['ip_constraints']} {r['ip_cover_rows']}"
+                f" {r['ip_cuts']} {'yes' if r['ip_optimal'] else 'reused' if r['ip_reused'] else 'no'}"
+                f" {r['roadmap_s']:.1f} {r['coverage_s']:.1f} {r['ip_s']:.1f} {r['ip_cbc_s']:.1f}"
+                f" {0 if refined.get('reused') else refined.get('evaluations', 0)} {r['refine_frames']}"
+                f" {r['refine_s']:.1f} {r['refine_coverage_s']:.1f} {r['solve_s']:.1f}"
             )
             ok &= r["achieved_coverage"] >= r["f"] - 1e-9 or not r["reachable"]
         for msg in result.extra["unreachable"]:
@@ -131,7 +152,8 @@ def run(args) -> int:
         for r in full:
             lines.append(
                 f"f=1.0 start {r['start']}: coverage {r['achieved_coverage']:.4f} energy {r['energy']:.2f}"
-                " (target coverage >= 0.995, energy <= 40; published 35.2-45.1 on the sphere)"
+                f" (tour {r['tour_energy']:.2f}; target coverage >= 0.995, energy <= 40; published 35.2-45.1"
+                " on the sphere)"
             )
         if len(full) > 1:
             cov = np.array([r["achieved_coverage"] for r in full])
@@ -140,8 +162,10 @@ def run(args) -> int:
             lines.append(
                 f"f=1.0 over {len(full)} starts: energy min {energy.min():.2f} median {np.median(energy):.2f}"
                 f" max {energy.max():.2f}; coverage min {cov.min():.4f} median {np.median(cov):.4f};"
-                f" best with coverage >= 0.995: {ok_e.min() if len(ok_e) else float('nan'):.2f}"
+                f" best with coverage >= 0.995: {ok_e.min() if len(ok_e) else float('nan'):.2f};"
+                f" tour (before refinement) median {np.median([r['tour_energy'] for r in full]):.2f}"
             )
+        lines.append(_time_line(result.extra["per_f"]))
         lines += [
             f"plans {len(result.plans)} on_front {int(result.nondominated().sum())}",
             f"sweep_wall_s {wall:.1f} (per start {wall / max(args.starts, 1):.1f};"
@@ -154,6 +178,22 @@ def run(args) -> int:
         ]
     sys.stdout.write("\n".join(lines) + "\n")
     return 0
+
+
+def _time_line(reports: list[dict]) -> str:
+    """Where the starts' time went, summed over plans (seconds in the process that ran the start):
+    rendering (roadmap and refinement), the IP (CBC's own part), and the rest (Python)."""
+    total = sum(r["solve_s"] for r in reports)
+    render = sum(r["coverage_s"] + r["refine_coverage_s"] for r in reports)
+    ip = sum(r["ip_s"] for r in reports)
+    cbc = sum(r["ip_cbc_s"] for r in reports)
+    rest = total - render - ip
+    share = 100.0 / max(total, 1e-9)
+    return (
+        f"time_in_starts_s {total:.1f}: coverage engine {render:.1f} ({render * share:.0f}%),"
+        f" IP {ip:.1f} ({ip * share:.0f}%; CBC {cbc:.1f}), other {rest:.1f} ({rest * share:.0f}%;"
+        " roadmap Python, refinement ranking, tours)"
+    )
 
 
 def _versus_lines(parallel, wall: float, serial, serial_wall: float) -> list[str]:

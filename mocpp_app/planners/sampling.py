@@ -9,7 +9,10 @@ samples stop adding coverage) it switches to AddMissingView: a random unobserved
 vertex near it joined to the graph, kept if its edges see something new; a different triangle each
 time, and a capped number of attempts, so an unreachable f ends with a message instead of a hang.
 An integer program then picks the cheapest closed walk through q0 observing everything the roadmap
-observes (planners/tour_ip.py), and its Euler tour is scored with the real energy model.
+observes (planners/tour_ip.py), and its Euler tour is scored with the real energy model. The tour
+runs through random roadmap vertices, so it zig-zags; with `refine` (the default) each plan is then
+straightened by the project's local search (planners/refine.py: coverage score no worse, energy
+lower, re-scored by the coverage engine) within a per-start evaluation budget.
 
 f values are processed in increasing order on one growing roadmap per start: the roadmap for f_i is
 exactly the prefix the sequential algorithm would have built (samples computed ahead in a batch stay
@@ -576,6 +579,81 @@ def _reachable(problem):
     return reachable(problem)
 
 
+class _StartRefiner:
+    """Refines a start's plans (planners/refine.py) within the start's budget: `refine_evaluations`
+    candidate plans shared by its targets in order (each gets an equal share of what is left, and
+    what one leaves unused passes on), so the plans depend only on (seed, start); `refine_seconds`
+    caps the start's refinement wall time (a safety limit). A tour equal to the last one (the
+    roadmap did not change) gets the last refined plan again without spending budget."""
+
+    def __init__(self, problem, params: dict[str, Any], targets: int, stop) -> None:
+        self.problem = problem
+        self.on = bool(params.get("refine"))
+        self.left = int(params.get("refine_evaluations", 0))
+        self.deadline = time.monotonic() + float(params.get("refine_seconds", 0.0))
+        self.targets = targets
+        self.cancel = _StopFlag(stop)
+        self.last: tuple[np.ndarray, PlanRecord, dict[str, Any]] | None = None
+
+    def refine(self, fi: int, pts: np.ndarray, tour) -> tuple[PlanRecord, dict[str, Any] | None]:
+        """The plan for target `fi` from its tour `pts` (scored `tour`), and what refinement did."""
+        from mocpp_app.planners.refine import refine_plan
+
+        plan = PlanRecord(pts, None, tour.coverage_score, tour.energy, tour.collisions)
+        if not self.on or len(pts) < 4:  # q0, one waypoint, q0: nothing to straighten
+            return plan, None
+        if self.last is not None and np.array_equal(self.last[0], pts):
+            return self.last[1], {**self.last[2], "reused": True}
+        share = self.left // max(1, self.targets - fi)
+        left_s = self.deadline - time.monotonic()
+        if share < 1 or left_s <= 0 or self.cancel.is_set():
+            return plan, None
+        closed = ClosedAt(self.problem, pts[0])
+        res = refine_plan(closed, pts[1:-1], max_seconds=left_s, max_evaluations=share, cancel=self.cancel)
+        self.left -= res.evaluations
+        info = res.to_dict()
+        if res.energy < tour.energy and res.coverage_score <= tour.coverage_score:
+            walk = closed.close(res.waypoints)
+            plan = PlanRecord(walk, None, res.coverage_score, res.energy, res.collisions)
+        self.last = (pts, plan, info)
+        return plan, info
+
+
+class ClosedAt:
+    """The problem as refinement sees a closed walk from q0: a plan is the walk's interior, scored
+    with q0 before and after it. refine_plan moves, drops and reorders a path's end points like any
+    others; through this view the walk still starts and ends at q0, and every candidate is priced
+    and scored with its closing edges."""
+
+    def __init__(self, problem, q0: np.ndarray) -> None:
+        self._problem = problem
+        self.q0 = np.asarray(q0, dtype=np.float64)
+
+    def close(self, plan) -> np.ndarray:
+        """q0, the interior, q0 (consecutive duplicates removed)."""
+        inner, _ = self._problem.positions(plan)
+        return self._problem.positions(np.vstack([self.q0[None], inner, self.q0[None]]))[0]
+
+    def evaluate(self, plan):
+        return self._problem.evaluate(self.close(plan))
+
+    def evaluate_many(self, plans):
+        return self._problem.evaluate_many([self.close(p) for p in plans])
+
+    def __getattr__(self, name: str):
+        return getattr(self._problem, name)  # settings, face_areas, cache, positions, ...
+
+
+class _StopFlag:
+    """`stop()` as the event refine_plan polls (is_set)."""
+
+    def __init__(self, stop) -> None:
+        self._stop = stop
+
+    def is_set(self) -> bool:
+        return bool(self._stop())
+
+
 def run_start(problem, params: dict[str, Any], fs, seed: int, si: int, q0, reach, stop, on_plan) -> bool:
     """Start `si`: its roadmap grown through the sorted targets `fs`, one plan per f handed to
     `on_plan(si, fi, plan, report)`; False when `stop()` ended it early. Depends only on (seed, si),
@@ -589,6 +667,7 @@ def run_start(problem, params: dict[str, Any], fs, seed: int, si: int, q0, reach
     )
     visibility = problem.visibility
     last: tuple[int, int, Any] | None = None  # (vertices, edges, solution) of the last IP
+    refiner = _StartRefiner(problem, params, len(fs), stop)
     for fi, f in enumerate(fs):
         if stop():
             return False
@@ -612,8 +691,10 @@ def run_start(problem, params: dict[str, Any], fs, seed: int, si: int, q0, reach
         pts = graph.positions[seq]
         if params["shortcut"]:
             pts = shortcut_walk(problem, graph, seq)
-        ev = problem.evaluate(pts)
-        plan = PlanRecord(pts, None, ev.coverage_score, ev.energy, ev.collisions)
+        tour = problem.evaluate(pts)
+        tr, cov_r, frames_r = time.perf_counter(), visibility.seconds, visibility.frames_rendered
+        plan, refined = refiner.refine(fi, pts, tour)
+        refine_s, refine_cov_s = time.perf_counter() - tr, visibility.seconds - cov_r
         report = {
             "start": si,
             "q0": [round(float(v), 4) for v in q0],
@@ -621,9 +702,12 @@ def run_start(problem, params: dict[str, Any], fs, seed: int, si: int, q0, reach
             "reachable": grown.reached,
             "message": grown.message,
             "roadmap_coverage": round(roadmap.coverage(), 6),
-            "achieved_coverage": round(1.0 - ev.coverage_score, 6),
-            "energy": round(ev.energy, 6),
-            "waypoints": len(pts),
+            "achieved_coverage": round(1.0 - plan.coverage_score, 6),
+            "energy": round(plan.energy, 6),
+            "tour_energy": round(tour.energy, 6),
+            "tour_coverage": round(1.0 - tour.coverage_score, 6),
+            "waypoints": len(plan.waypoints),
+            "tour_waypoints": len(pts),
             "roadmap_vertices": roadmap.n_vertices,
             "roadmap_edges": len(roadmap.edges),
             "component_vertices": graph.n_vertices,
@@ -632,8 +716,8 @@ def run_start(problem, params: dict[str, Any], fs, seed: int, si: int, q0, reach
             "missing_attempts": grown.missing_attempts,
             "edge_evaluations": roadmap.edge_evaluations,
             "new_edge_evaluations": roadmap.edge_evaluations - edges0,
-            "frames": visibility.frames_rendered - frames0,
-            "coverage_s": round(visibility.seconds - cov_s0, 3),
+            "frames": frames_r - frames0,
+            "coverage_s": round(cov_r - cov_s0, 3),
             "roadmap_s": round(grow_s, 3),
             "ip_reused": reused,
             "ip_variables": sol.variables,
@@ -648,6 +732,10 @@ def run_start(problem, params: dict[str, Any], fs, seed: int, si: int, q0, reach
             "ip_status": sol.status,
             "ip_s": 0.0 if reused else round(sol.seconds, 3),
             "ip_cbc_s": 0.0 if reused else round(sol.cbc_seconds, 3),
+            "refine": refined,
+            "refine_s": round(refine_s, 3),
+            "refine_coverage_s": round(refine_cov_s, 3),
+            "refine_frames": visibility.frames_rendered - frames_r,
             "solve_s": round(time.perf_counter() - tg, 3),
         }
         on_plan(si, fi, plan, report)
@@ -773,6 +861,20 @@ class SamplingPlanner(Planner):
         Param("turn_cost", 0.5, "IP turn-cost estimate per traversal, in units of w_rot", 0.0, 2.0),
         Param("shortcut", True, "drop waypoints whose edges only see what the rest of the walk sees"),
         Param(
+            "refine",
+            True,
+            "refine each plan with the local search (lower energy, coverage score no worse, re-scored "
+            "by the coverage engine)",
+        ),
+        Param(
+            "refine_evaluations",
+            400,
+            "candidate plans the refinement scores per start, shared by its targets (deterministic)",
+            0,
+            1_000_000,
+        ),
+        Param("refine_seconds", 600.0, "wall-time cap of a start's refinement (a safety limit)", 0.0, 3600.0),
+        Param(
             "ip_max_nodes",
             2000,
             "branch-and-bound nodes per CBC solve (0: no limit); with one CBC thread this keeps the plans "
@@ -895,6 +997,11 @@ class SamplingPlanner(Planner):
                 "executor": "dask" if address is not None else "processes" if workers > 1 else "in turn",
                 "per_f": reports,
                 "unreachable": [r["message"] for r in reports if not r["reachable"]],
+                **(
+                    {"refined": [{"plan": i, **r["refine"]} for i, r in enumerate(reports) if r["refine"]]}
+                    if params["refine"]
+                    else {}
+                ),
             },
         )
 
