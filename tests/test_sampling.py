@@ -296,3 +296,22 @@ def test_closed_view_scores_the_interior_with_q0_at_both_ends(box_problem):
     a, b = view.evaluate_many([inner])[0], box_problem.evaluate(walk)
     assert a.energy == b.energy and a.coverage_score == b.coverage_score
     assert view.settings is box_problem.settings
+
+
+@pytest.mark.parametrize("stall", [False, True])
+def test_samples_computed_ahead_do_not_change_the_roadmap(box_problem, monkeypatch, stall):
+    """How many Sobol samples are computed together is only a speed knob (a pool of workers gets
+    batches, a parallel start one sample at a time): the same vertices, edges and stall point."""
+    q0 = random_start(box_problem, np.random.default_rng(3))
+    grown = []
+    for ahead in (1, 7):
+        monkeypatch.setattr(Roadmap, "_ahead", lambda self, n=ahead: n)
+        roadmap = Roadmap(box_problem, q0, seed=11, k=5)
+        # the box's reachable coverage is about 0.82: a 0.99 target stalls
+        target, kw = (0.99, {"stall_samples": 6, "stall_gain": 0.02}) if stall else (0.7, {})
+        state = roadmap.grow_sobol(target, **kw)
+        grown.append((state, roadmap.points, roadmap.edges, roadmap.sobol_used, roadmap._pending))
+    (s1, p1, e1, u1, pend1), (s7, p7, e7, u7, pend7) = grown
+    assert s1 == s7 == ("stalled" if stall else "reached")
+    assert np.array_equal(p1, p7) and e1 == e7 and u1 == u7
+    assert pend1 == [] and len(pend7) < 7  # the rest of the last batch waits for the next target

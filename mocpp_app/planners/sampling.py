@@ -148,8 +148,8 @@ class Roadmap:
         self._sobol = qmc.Sobol(3, scramble=True, rng=np.random.default_rng(seed)).random_base2(m)
         self._sobol = lo + self._sobol * (hi - lo)
         self._sobol_next = 0
-        self.sobol_used = 0
-        self._pending: list[np.ndarray] = []
+        self.sobol_used = 0  # Sobol points drawn up to the last sample added (valid or not)
+        self._pending: list[tuple[int, np.ndarray]] = []  # (Sobol index, point) computed ahead
         self._tries = np.zeros(len(self.areas), dtype=np.int32)  # AddMissingView aims per triangle
         self.tries_per_triangle = int(tries_per_triangle)
         self.missing_attempts = 0
@@ -210,8 +210,8 @@ class Roadmap:
         return v
 
     # -- Sobol phase -----------------------------------------------------------------------------
-    def _next_samples(self, n: int) -> list[np.ndarray]:
-        """The next `n` valid Sobol samples (pending ones first)."""
+    def _next_samples(self, n: int) -> list[tuple[int, np.ndarray]]:
+        """The next `n` valid Sobol samples with their Sobol indices (pending ones first)."""
         out = self._pending[:n]
         self._pending = self._pending[n:]
         while len(out) < n and self._sobol_next < len(self._sobol):
@@ -219,10 +219,18 @@ class Roadmap:
             raw = self._sobol[self._sobol_next : self._sobol_next + 4 * need]
             good = np.flatnonzero(valid_positions(self.problem, raw))[:need]
             consumed = int(good[-1]) + 1 if len(good) == need else len(raw)
+            out.extend((self._sobol_next + int(i), raw[i]) for i in good)
             self._sobol_next += consumed
-            self.sobol_used += consumed
-            out.extend(raw[i] for i in good)
         return out
+
+    def _ahead(self) -> int:
+        """Sobol samples whose edges are computed together. Samples computed ahead of the target are
+        wasted, so only a pool of several coverage workers gets a batch (growing with the roadmap, up
+        to `batch`); one engine in this process (a parallel start) computes each sample when needed.
+        The roadmap, and so the plan, is the same either way."""
+        if getattr(self.problem.visibility, "workers", 1) <= 1:
+            return 1
+        return int(np.clip(self.n_vertices // 2, 4, self.batch))
 
     def _neighbour_lists(
         self, cands: np.ndarray, allowed: np.ndarray | None = None, chain: bool = True, k: int | None = None
@@ -253,43 +261,50 @@ class Roadmap:
         self.seconds += time.perf_counter() - t0
         return recs
 
-    def _commit(self, cands: list[np.ndarray], nbrs: list[list[int]], target: float) -> int:
-        """Compute every candidate's edges in one batch, then add candidates in order until the
-        coverage reaches `target`; returns how many were added (the rest stay pending)."""
+    def _commit(self, cands: list[tuple[int, np.ndarray]], nbrs: list[list[int]], done) -> bool:
+        """Compute every candidate's edges in one batch, then add candidates in order until
+        `done()` (checked after each); the rest stay pending. True when `done()` stopped it."""
         n = self.n_vertices
-        pts = np.vstack([self.points, np.array(cands)])
+        points = [p for _, p in cands]
+        pts = np.vstack([self.points, np.array(points)])
         a = [pts[u] for j, lst in enumerate(nbrs) for u in lst]
-        b = [cands[j] for j, lst in enumerate(nbrs) for _ in lst]
+        b = [points[j] for j, lst in enumerate(nbrs) for _ in lst]
         recs = self._edge_records(np.array(a).reshape(-1, 3), np.array(b).reshape(-1, 3))
         pos = 0
         for j, lst in enumerate(nbrs):
             rs = recs[pos : pos + len(lst)]
             pos += len(lst)
-            v = self._add_vertex(cands[j], lst, rs)
+            v = self._add_vertex(points[j], lst, rs)
             assert v == n + j
-            if self.coverage() >= target:
+            self.sobol_used = cands[j][0] + 1
+            if done():
                 self._pending = list(cands[j + 1 :]) + self._pending
-                return j + 1
-        return len(cands)
+                return True
+        return False
 
     def grow_sobol(
         self, target: float, stall_samples: int = 64, stall_gain: float = 0.005, should_stop=None
     ) -> str:
-        """Add Sobol samples until coverage >= target; 'reached', 'stalled' (recent samples added less
-        than `stall_gain`), 'exhausted' (max_samples used) or 'stopped'."""
-        history: list[tuple[int, float]] = [(self.n_vertices, self.coverage())]
+        """Add Sobol samples until coverage >= target; 'reached', 'stalled' (the last `stall_samples`
+        samples added less than `stall_gain`), 'exhausted' (max_samples used) or 'stopped'. Both tests
+        run after every sample, so the result does not depend on how many are computed together."""
+        n0 = self.n_vertices
+        history = [self.coverage()]  # coverage after n0, n0 + 1, ... vertices
+
+        def done() -> bool:
+            cov = self.coverage()
+            history.append(cov)
+            k = self.n_vertices - n0
+            return cov >= target or (k >= stall_samples and cov - history[k - stall_samples] < stall_gain)
+
         while self.coverage() < target:
             if should_stop is not None and should_stop():
                 return "stopped"
-            # Small batches while the roadmap is small: samples computed ahead are wasted at the end.
-            cands = self._next_samples(int(np.clip(self.n_vertices // 2, 4, self.batch)))
+            cands = self._next_samples(self._ahead())
             if not cands:
                 return "exhausted"
-            nbrs = self._neighbour_lists(np.array(cands))
-            self._commit(cands, nbrs, target)
-            history.append((self.n_vertices, self.coverage()))
-            old = [c for nv, c in history if nv <= self.n_vertices - stall_samples]
-            if old and self.coverage() - old[-1] < stall_gain and self.coverage() < target:
+            nbrs = self._neighbour_lists(np.array([p for _, p in cands]))
+            if self._commit(cands, nbrs, done) and self.coverage() < target:
                 return "stalled"
         return "reached"
 
@@ -640,7 +655,12 @@ class ClosedAt:
     def evaluate_many(self, plans):
         return self._problem.evaluate_many([self.close(p) for p in plans])
 
+    def evaluate_known(self, plan):
+        return self._problem.evaluate_known(self.close(plan))
+
     def __getattr__(self, name: str):
+        if name.startswith("evaluate"):  # a scoring method this view does not close: refuse, not misprice
+            raise AttributeError(f"ClosedAt does not close plans for {name}")
         return getattr(self._problem, name)  # settings, face_areas, cache, positions, ...
 
 
