@@ -692,17 +692,25 @@ class RasterEngine:
 
     def _frames(self, group: CameraViews, proj: np.ndarray, in_view: np.ndarray):
         """Every pose of `group` counts as a rendered frame; those with chunks in view yield (pose
-        index, its MVP matrix as bytes, the draw ranges of those chunks)."""
+        index, its MVP matrix as bytes, the draw ranges of those chunks, nearest chunk first).
+
+        Front to back: the early depth test then rejects most hidden fragments before their fragment
+        shader runs (measured on llvmpipe, manifold: 4 % less per frame without quality limits, and
+        the limits' extra cost per frame 16 % -> 12 %). At an exact depth tie the chunk drawn first
+        wins, as before; only which one that is changed (ties have no right answer: coverage/ties.py)."""
         for k in range(len(group)):
             chunks = np.flatnonzero(in_view[k])
             self.frames_rendered += 1
             if len(chunks) == 0:
                 continue
             mvp = (proj @ look_at(group.eyes[k], group.forward[k], group.up[k])).T.astype("f4").tobytes()
-            yield k, mvp, self._runs(chunks)
+            centre, radius = self.chunk_centre[chunks], self.chunk_radius[chunks]
+            gap = np.linalg.norm(centre - group.eyes[k], axis=1) - radius
+            yield k, mvp, self._runs(chunks[np.argsort(gap, kind="stable")])
 
     def _runs(self, chunks: np.ndarray):
-        """Merge adjacent chunks into contiguous draw ranges (start face, face count)."""
+        """Draw ranges (start face, face count) of the chunks in the given order, where a chunk that
+        directly follows the previous one in storage joins its range."""
         starts = self.chunk_start[chunks]
         counts = self.chunk_count[chunks]
         breaks = np.flatnonzero(starts[1:] != starts[:-1] + counts[:-1]) + 1
