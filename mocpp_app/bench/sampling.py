@@ -1,10 +1,12 @@
 """`mocpp bench sampling`: the sampling planner's sweep over f, with per-f cost and quality figures.
 
 Per f: Sobol samples, AddMissingView attempts, edges evaluated and frames rendered for it, roadmap
-size, IP size, roadmap time (and its coverage-engine part), IP time and CBC's own time, achieved
-coverage (and whether f was reachable against the structure's reachable coverage); then the sweep's
-wall time, the front's hypervolume at the structure's reference point, and the
-guarantee check (achieved coverage >= f for every f, or f reported unreachable).
+size, IP size, roadmap time (and its coverage-engine part), IP time and CBC's own time, the IP tour's
+energy and what refinement made of it (evaluations, frames, time and its coverage-engine part),
+achieved coverage (and whether f was reachable against the structure's reachable coverage); then
+where the starts' time went (coverage engine, IP, the rest), the sweep's wall time, the front's
+hypervolume at the structure's reference point, and the guarantee check (achieved coverage >= f for
+every f, or f reported unreachable).
 """
 
 from __future__ import annotations
