@@ -8,9 +8,12 @@ The bench prints:
 * a workbench-style upload (structure_from_bytes of the file's bytes, then the grid), in a fresh
   process: seconds and peak RSS (skipped, with the reason, above the upload size limit);
 * in this process, step by step (peak RSS per step, the kernel's high-water mark reset before each):
-  load, decimation to the planning proxy, grid and distances, a full default NSGA-II run (pop 40,
-  400 generations) on the proxy, and the re-scoring of its final plans on the full mesh, with the
-  per-plan coverage-score differences proxy vs full (worst and median) and the front size.
+  load, decimation to the planning proxy, grid and distances, the proxy's area weights and its
+  calibration, a full default NSGA-II run (pop 40, 400 generations) on the proxy (with the refits
+  of its area model on the front, planners/proxy_fit.py), and the re-scoring of its final plans on
+  the full mesh, with the per-plan coverage-score differences proxy vs full (worst and median),
+  the front size, and the wall time split (proxy build, grid, search, rescore) for the 10-minute
+  target.
 
 `--no-run` stops after the grid (the memory check for a 5M-triangle mesh: `--triangles 5000000`).
 """
@@ -179,20 +182,33 @@ def run(args) -> int:
     say("decimating...")
     t0 = time.perf_counter()
     proxy, _ = planning_proxy(structure, args.decimate, args.no_decimate)
-    step("decimate", time.perf_counter() - t0)
+    decimate_s = time.perf_counter() - t0
+    step("decimate", decimate_s)
     shown = proxy.triangles if proxy is not None else "none"
     print(f"triangles full {structure.triangles} proxy {shown}")
     settings = settings_from_args(args)
     problem = InspectionProblem(
         structure, settings, engine=args.engine, workers=args.workers or _workers(args), proxy=proxy
     )
+    split = {"decimate": decimate_s}
     try:
         say("grid and distances...")
         t0 = time.perf_counter()
         count = problem.grid.count
-        step(f"grid ({count} candidate waypoints)", time.perf_counter() - t0)
+        split["grid"] = time.perf_counter() - t0
+        step(f"grid ({count} candidate waypoints)", split["grid"])
         if not args.no_run:
-            _plan(args, problem, step, say)
+            if proxy is not None:
+                say("proxy area weights and calibration...")
+                t0 = time.perf_counter()
+                _ = problem.face_areas  # cached: the run uses it
+                split["weights"] = time.perf_counter() - t0
+                step("proxy area weights (full-mesh area nearest each proxy triangle)", split["weights"])
+                t0 = time.perf_counter()
+                problem.calibrate_proxy()  # the run would do it first; timed here as proxy building
+                split["calibration"] = time.perf_counter() - t0
+                step("proxy calibration (random edges on both meshes)", split["calibration"])
+            _plan(args, problem, step, say, split)
     finally:
         problem.close()
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
@@ -213,9 +229,10 @@ def _largest(steps: list[str]) -> float:
     return max(float(s.split("peak RSS ")[1].split()[0]) * 1024.0 for s in steps)
 
 
-def _plan(args, problem, step, say) -> None:
+def _plan(args, problem, step, say, split: dict[str, float]) -> None:
     from mocpp_app.commands.progress import PlanProgressBar
     from mocpp_app.planners.base import Termination
+    from mocpp_app.planners.proxy_fit import refit_summary
     from mocpp_app.planners.runner import execute
 
     params = {"generations": args.generations}
@@ -226,9 +243,22 @@ def _plan(args, problem, step, say) -> None:
     total = time.perf_counter() - t0
     report = result.extra.get("proxy") or {}
     rescore = float(report.get("rescore_s", 0.0))
+    model = report.get("model") or {}
+    refit = float(model.get("refit_s", 0.0))
     step(f"run (NSGA-II pop 40, {args.generations} generations, on the proxy)", total - rescore)
     print(f"rescore on the full mesh: {rescore:.1f} s ({len(result.plans)} plans)")
     print(f"run + rescore: {total:.1f} s ({total / 60:.1f} min)")
+    refits = refit_summary(model)
+    if refits:
+        print(refits)
+    build = split["decimate"] + split.get("weights", 0.0) + split.get("calibration", 0.0)
+    whole = build + split["grid"] + total
+    print(
+        f"wall time split: proxy build {build:.1f} s (decimate {split['decimate']:.1f}, area weights"
+        f" {split.get('weights', 0.0):.1f}, calibration {split.get('calibration', 0.0):.1f}), grid"
+        f" {split['grid']:.1f} s, search {total - rescore:.1f} s (of which refits on the full mesh"
+        f" {refit:.1f}), rescore {rescore:.1f} s; after loading {whole:.1f} s ({whole / 60:.1f} min)"
+    )
     diff = np.abs(np.asarray(report.get("coverage_score_full_minus_proxy", []), dtype=float))
     signed = np.asarray(report.get("coverage_score_full_minus_proxy", []), dtype=float)
     if len(diff):

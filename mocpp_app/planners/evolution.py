@@ -135,6 +135,7 @@ class EvolutionRun:
     archive: FrontArchive = field(default_factory=FrontArchive)
     history: list[Progress] = field(default_factory=list)
     evaluations: int = 0  # real evaluations so far
+    refit: Any = None  # planners/proxy_fit.ProxyRefit on a proxy (recalibrate), else None
 
     @classmethod
     def begin(
@@ -147,10 +148,40 @@ class EvolutionRun:
         callback: ProgressCallback | None,
     ) -> EvolutionRun:
         """A run's bookkeeping, its clock started before its EvolutionStart is computed."""
-        started = time.monotonic()
-        return cls(problem, evolution_start(problem, params, rng, n), stop, callback, started)
+        from mocpp_app.planners.proxy_fit import ProxyRefit
 
-    def score(self, genomes: Sequence[Sequence[int]]) -> list[tuple[tuple[float, float], PlanRecord]]:
+        started = time.monotonic()
+        run = cls(problem, evolution_start(problem, params, rng, n), stop, callback, started)
+        run.refit = ProxyRefit(problem) if getattr(problem, "proxy", None) is not None else None
+        return run
+
+    def recalibrate(
+        self, generation: int, genomes: Sequence[Sequence[int]]
+    ) -> list[tuple[tuple[float, float], PlanRecord]] | None:
+        """At the proxy's refit generations (planners/proxy_fit.py), refit its area model on the
+        archive's front; when the model changed, the archive is re-scored under it and the new
+        (objectives, record) of `genomes` (the planner's population) returned, else None. Edges
+        are cached: no rendering, and these are not counted as evaluations."""
+        last = self.stop.max_generations
+        if self.refit is None or not self.refit.due(generation) or self.stop.cancel.is_set():
+            return None
+        if last is not None and generation >= last:  # a fit on the final front itself: not used
+            return None
+        try:
+            if not self.refit.refit(generation, self.archive.genomes):
+                return None
+        except Exception:
+            if self.stop.cancel.is_set():
+                return None
+            raise
+        known = [list(g) for g in self.archive.genomes]
+        self.archive = FrontArchive()
+        self.score(known, count=False)
+        return self.score(genomes, count=False)
+
+    def score(
+        self, genomes: Sequence[Sequence[int]], count: bool = True
+    ) -> list[tuple[tuple[float, float], PlanRecord]]:
         """(selection objectives, PlanRecord) per genome, from one batched evaluation, each added to
         the archive. Raises Cancelled when the cancel event stopped the batch."""
         genomes = [list(g) for g in genomes]
@@ -162,7 +193,7 @@ class EvolutionRun:
             if self.stop.cancel.is_set():
                 raise Cancelled from None
             raise
-        self.evaluations += len(genomes)
+        self.evaluations += len(genomes) if count else 0
         records = [plan_record(self.problem, g, ev) for g, ev in zip(genomes, evs)]
         self.archive.add(genomes, records)
         return [(objectives(ev, self.start.energy_cap), r) for ev, r in zip(evs, records)]

@@ -128,6 +128,16 @@ class Nsga2Planner(Planner):
                 ind.fitness.values = objs
                 ind.record = record
 
+        def recalibrate(pop: list, generation: int) -> list:
+            """pop re-scored when the proxy's area model was refitted (evolution.recalibrate)."""
+            rescored = run.recalibrate(generation, pop)
+            if rescored is None:
+                return pop
+            for ind, (objs, record) in zip(pop, rescored):
+                ind.fitness.values = objs
+                ind.record = record
+            return tools.selNSGA2(pop, n)
+
         def finish(pop: list, generation: int, cancelled: bool) -> PlannerResult:
             return run.result(self.name, params, seed, [(i, i.record) for i in pop], generation, cancelled)
 
@@ -138,7 +148,7 @@ class Nsga2Planner(Planner):
             evaluate(pop)
         except evo.Cancelled:
             return finish([], 0, True)
-        pop = tools.selNSGA2(pop, n)  # assigns crowding distances for the first tournament
+        pop = recalibrate(tools.selNSGA2(pop, n), 0)  # crowding distances for the first tournament
         generation = 0
         run.report(generation, [i.record for i in pop])
         while not stop.should_stop(generation, run.evaluations):
@@ -164,6 +174,7 @@ class Nsga2Planner(Planner):
                 return finish(pop, generation, True)
             pop = tools.selNSGA2(pop + offspring, n)  # also sets crowding within each front
             generation += 1
+            pop = recalibrate(pop, generation)
             run.report(generation, [i.record for i in pop])
         return finish(pop, generation, stop.cancel.is_set())
 
