@@ -216,6 +216,12 @@ def run(args) -> int:
     per_m = _largest(steps) * 1e6 / structure.triangles
     print(f"MB per million triangles (this process's largest step): {per_m:.0f}")
     print(cpu_share_line(cpu0, cpu_times()) + " (steal: time the hypervisor gave to others)")
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+    print(
+        f"CPU seconds of this bench (process + its coverage workers and children): {cpu:.0f};"
+        f" on {os.cpu_count()} idle cores at least {cpu / (os.cpu_count() or 1) / 60:.1f} min of wall time"
+    )
     return 0
 
 
@@ -251,6 +257,12 @@ def _plan(args, problem, step, say, split: dict[str, float]) -> None:
     refits = refit_summary(model)
     if refits:
         print(refits)
+        for r in model["refits"]:  # how far the model in use was off on the front, generation by generation
+            print(
+                f"  refit at generation {r['generation']}: front {r['plans']} plans, worst |d| before"
+                f" {r['worst_abs_error_before']:.4f} after {r['worst_abs_error_after']:.4f},"
+                f" {r['new_full_edges']} new full-mesh edges"
+            )
     build = split["decimate"] + split.get("weights", 0.0) + split.get("calibration", 0.0)
     whole = build + split["grid"] + total
     print(
