@@ -158,3 +158,72 @@ def test_two_pass_agrees_with_full_resolution_and_finds_the_tiny_triangle(monkey
         assert (fast.witnesses[fast.mask] >= 0).all()
     finally:
         problem.close()
+
+
+def test_cancel_stops_the_computation_between_batches_and_keeps_nothing(monkeypatch):
+    """`cancel` set during the computation (here by the first progress report) raises
+    ReachableCancelled at the next batch: far fewer frames than the whole computation, and nothing is
+    memoised, so a later call computes it in full. The sampling planner then stops with no plans."""
+    import threading
+
+    from mocpp_app.coverage.reachable import ReachableCancelled, reachable
+    from mocpp_app.planners.base import Termination
+    from mocpp_app.planners.sampling import SamplingPlanner
+
+    monkeypatch.setenv("MOCPP_CACHE_DIR", "off")
+    problem = InspectionProblem(
+        box_with_hidden_triangle(), ModelSettings(resolution=64, volume_scaling=100), engine="raster"
+    )
+    try:
+        cancel = threading.Event()
+        before = problem.visibility.frames_rendered
+        with pytest.raises(ReachableCancelled):
+            reachable(problem, headings=4, progress=lambda d, n: cancel.set(), cancel=cancel)
+        partial = problem.visibility.frames_rendered - before
+        full = reachable(problem, headings=4)  # not memoised: computed in full now
+        assert 0 < partial < full.stats["frames"] / 4
+        stopped = Termination()
+        stopped.cancel.set()
+        problem2 = InspectionProblem(
+            box_with_hidden_triangle(), ModelSettings(resolution=64, volume_scaling=100), engine="raster"
+        )
+        try:
+            planner = SamplingPlanner()
+            result = planner.solve(problem2, planner.resolve_params({"starts": 1}), 0, stopped)
+        finally:
+            problem2.close()
+        assert result.cancelled and result.plans == [] and "reachable" in result.extra["stopped"]
+    finally:
+        problem.close()
+
+
+def test_two_pass_witnesses_see_their_triangles(monkeypatch):
+    """Every witness of the two-pass computation sees its triangle from its own views at full
+    resolution (frames are camera-major: a waypoint's frames of the second pass are gathered by
+    waypoint before they are rendered and credited to it)."""
+    from mocpp_app.coverage.reachable import _per_point_groups, reachable
+
+    monkeypatch.setenv("MOCPP_CACHE_DIR", "off")
+    problem = InspectionProblem(
+        box_with_a_tiny_tile(), ModelSettings(resolution=1024, volume_scaling=100), engine="raster"
+    )
+    try:
+        fast = reachable(problem, headings=2)
+        assert fast.stats["full_frames"] > 0
+        points = problem.grid.points
+        rows = problem.visibility.visible_sets(
+            _per_point_groups(waypoint_views(problem, points, 2), len(points))
+        )
+        sees = np.zeros((len(points), problem.structure.triangles), dtype=bool)
+        for p, r in enumerate(rows):
+            sees[p, r] = True
+        tri, k = np.nonzero(fast.witnesses >= 0)
+        ok = sees[fast.witnesses[tri, k], tri]
+        # a first-pass witness saw it through a 256 px ray, which no full-resolution ray repeats: a
+        # few edge-on or sliver triangles are seen by one and not the other (1 % here; 14 % when the
+        # second pass credited frames to the wrong waypoints)
+        assert ok.mean() >= 0.97, f"{(~ok).sum()} of {len(ok)} witnesses do not see their triangle"
+        tiny = int(np.argmin(problem.face_areas))
+        assert ok[tri == tiny].all()  # found by the second pass only: credited to a waypoint that sees it
+    finally:
+        problem.close()

@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 import time
 import weakref
 from collections.abc import Callable
@@ -38,7 +39,9 @@ import scipy.sparse as sp
 from mocpp_app.coverage.views import CameraViews, camera_axes
 
 _memo: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-CACHE_VERSION = 3  # 3: two-pass or exact (2: .npz with witnesses, 1: .npy mask only)
+# 4: second-pass frames credited to their own waypoint; 3: two-pass or exact (2: .npz with witnesses,
+# 1: .npy mask only)
+CACHE_VERSION = 4
 WITNESSES = 3  # waypoints kept per reachable triangle
 
 
@@ -119,6 +122,10 @@ def cache_path(problem, headings: int = 8, resolution: int | None = None, exact:
     return None if folder is None else folder / f"reachable-{_key(problem, headings, res, exact)}.npz"
 
 
+class ReachableCancelled(Exception):
+    """`cancel` was set while the reachable set was being computed (nothing is memoised or saved)."""
+
+
 def reachable(
     problem,
     headings: int = 8,
@@ -126,11 +133,14 @@ def reachable(
     resolution: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     exact: bool = False,
+    cancel: threading.Event | None = None,
 ) -> Reachable:
     """The reachable set of `problem`: every grid waypoint's views at the model's resolution (or
     `resolution`, a quicker, coarser estimate), in two passes unless `exact` (every frame at full
     resolution, the reference), memoised on the problem, cached on disk. `progress(done, total)`
-    (optional) hears how far it is, in first-pass frame costs (total may change after the first pass)."""
+    (optional) hears how far it is, in first-pass frame costs (total may change after the first pass).
+    `cancel` (optional) is polled between batches of frames: when set, ReachableCancelled is raised
+    within one batch (a run stopped during the minutes this takes on a large mesh stops then)."""
     res = problem.settings.resolution if resolution is None else int(resolution)
     if resolution is None and problem.settings.rig is not None:
         res = 0  # 0: each of the rig's cameras at its own resolution
@@ -140,7 +150,7 @@ def reachable(
     path = cache_path(problem, headings, res, exact) if use_disk else None
     result = _load(problem, path) if path is not None else None
     if result is None:
-        result = _compute(problem, headings, res, progress, exact)
+        result = _compute(problem, headings, res, progress, exact, cancel)
         if path is not None:
             _save(path, result)
     memo[(headings, res, exact)] = result
@@ -231,15 +241,21 @@ DOUBT_PIXELS = 2.0  # an unseen neighbour thinner than this in first-pass pixels
 FULL_COST = 5  # a full-resolution frame costs about this many first-pass frames (measured: 4.5-5.3)
 
 
-def _render(service, groups: list, progress, done: int, total: int, weight: int) -> list[np.ndarray]:
-    """Visible sets of `groups`, in batches when a progress callback listens (same sets)."""
-    if progress is None:
+def _render(
+    service, groups: list, progress, done: int, total: int, weight: int, cancel=None
+) -> list[np.ndarray]:
+    """Visible sets of `groups`, in batches when a progress callback listens or `cancel` may be set
+    (same sets)."""
+    if progress is None and cancel is None:
         return service.visible_sets(groups)
     rows: list[np.ndarray] = []
     step = max(1, -(-len(groups) // PROGRESS_STEPS))
     for i in range(0, len(groups), step):
+        if cancel is not None and cancel.is_set():
+            raise ReachableCancelled("reachable coverage: cancelled")
         rows += service.visible_sets(groups[i : i + step])
-        progress(done + weight * min(i + step, len(groups)), total)
+        if progress is not None:
+            progress(done + weight * min(i + step, len(groups)), total)
     return rows
 
 
@@ -342,7 +358,9 @@ def _thin_in_view(corners: np.ndarray, frame: np.ndarray, poses: _Poses) -> np.n
     return in_front & (behind | ((over_u > 0) & (over_w > 0) & (inside < DOUBT_PIXELS * poses.pixel[frame])))
 
 
-def _compute(problem, headings: int, resolution: int, progress=None, exact: bool = False) -> Reachable:
+def _compute(
+    problem, headings: int, resolution: int, progress=None, exact: bool = False, cancel=None
+) -> Reachable:
     """Every waypoint's views at `resolution` (0: each camera's own). Unless `exact`, a first pass
     renders every frame at COARSE pixels wide (about a fifth of the cost) and only the frames in doubt
     (_doubt_frames) are rendered again at full resolution; a triangle seen in either counts."""
@@ -357,13 +375,13 @@ def _compute(problem, headings: int, resolution: int, progress=None, exact: bool
     stats: dict[str, Any] = {"resolution": resolution, "waypoints": len(points), "headings": headings}
     if not two_pass:
         groups = _per_point_groups(views, len(points))
-        point_rows = _render(service, groups, progress, 0, len(groups), 1)
+        point_rows = _render(service, groups, progress, 0, len(groups), 1, cancel)
         stats["method"] = "exact" if exact else "single pass"
     else:
         coarse = [CameraViews(v.camera.scaled(COARSE), v.eyes, v.forward, v.up, v.limits) for v in views]
         n_frames = sum(len(v) for v in views)
         guess = n_frames + FULL_COST * n_frames // 4
-        rows = _render(service, _frames(coarse), progress, 0, guess, 1)
+        rows = _render(service, _frames(coarse), progress, 0, guess, 1, cancel)
         seen = np.zeros(n_faces, dtype=bool)
         for r in rows:
             seen[r] = True
@@ -372,11 +390,13 @@ def _compute(problem, headings: int, resolution: int, progress=None, exact: bool
         t2 = time.perf_counter()
         # Again at full resolution, one group per waypoint (one bitset read back per waypoint)
         owner = np.concatenate([np.repeat(np.arange(len(points)), k) for k in per])
+        # frames are camera-major, so one waypoint's frames are not contiguous: group them by owner
+        doubt = doubt[np.argsort(owner[doubt], kind="stable")]
         again_points, first = np.unique(owner[doubt], return_index=True)
-        groups = [_subset(views, f) for f in np.split(doubt, first[1:])] if len(doubt) else []
+        groups = [_subset(views, np.sort(f)) for f in np.split(doubt, first[1:])] if len(doubt) else []
         total = n_frames + FULL_COST * len(doubt)
         weight = FULL_COST * len(doubt) // max(len(groups), 1)
-        again = _render(service, groups, progress, n_frames, total, weight)
+        again = _render(service, groups, progress, n_frames, total, weight, cancel)
         if progress is not None:
             progress(total, total)
         counts = np.array([len(r) for r in rows] + [len(r) for r in again], dtype=np.int64)

@@ -35,6 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.stats import qmc
 
+from mocpp_app.coverage.reachable import ReachableCancelled
 from mocpp_app.errors import MocppError
 from mocpp_app.planners.base import (
     Param,
@@ -588,10 +589,10 @@ def shortcut_walk(problem, graph: TourGraph, seq: list[int]) -> np.ndarray:
     return np.array(pts)
 
 
-def _reachable(problem):
+def _reachable(problem, cancel=None):
     from mocpp_app.coverage.reachable import reachable
 
-    return reachable(problem)
+    return reachable(problem, cancel=cancel)
 
 
 class _StartRefiner:
@@ -962,8 +963,23 @@ class SamplingPlanner(Planner):
         address = dask_address()
         client = connect(address) if address is not None else None  # before the long work: fail fast
         try:
-            reach = _reachable(problem) if params["reachable"] or float(params["f_max"]) <= 0.0 else None
+            needed = params["reachable"] or float(params["f_max"]) <= 0.0
+            reach = _reachable(problem, termination.cancel) if needed else None
             fs = self.targets(problem, params, reach)
+        except ReachableCancelled:  # stopped while the reachable coverage was computed: no plans yet
+            if client is not None:
+                client.close()
+            return PlannerResult(
+                planner=self.name,
+                params=params,
+                seed=seed,
+                plans=[],
+                history=[],
+                evaluations=0,
+                runtime_s=time.monotonic() - t0,
+                cancelled=True,
+                extra={"stopped": "during the reachable coverage, before any start"},
+            )
         except BaseException:
             if client is not None:
                 client.close()
