@@ -656,9 +656,6 @@ class ClosedAt:
     def evaluate_many(self, plans):
         return self._problem.evaluate_many([self.close(p) for p in plans])
 
-    def evaluate_known(self, plan):
-        return self._problem.evaluate_known(self.close(plan))
-
     def __getattr__(self, name: str):
         if name.startswith("evaluate"):  # a scoring method this view does not close: refuse, not misprice
             raise AttributeError(f"ClosedAt does not close plans for {name}")
