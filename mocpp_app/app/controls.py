@@ -59,7 +59,7 @@ PARAM_WORDS: dict[str, tuple[str, str]] = {
     "p_seeded": ("share of sweep plans at start", "probability"),
     "seed_spirals": ("add spiral sweeps to the start", ""),
     "energy_cap": ("cap energy at the densest sweep", ""),
-    "refine": ("refine the front at the end", ""),
+    "refine": ("refine the plans found (remove detours)", ""),
     "refine_seconds": ("refinement time limit", "s"),
     "refine_plans": ("plans to refine", "plans"),
     "refine_evaluations": ("refinement budget", "plans scored"),
