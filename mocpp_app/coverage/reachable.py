@@ -391,9 +391,10 @@ def _compute(
         # Again at full resolution, one group per waypoint (one bitset read back per waypoint)
         owner = np.concatenate([np.repeat(np.arange(len(points)), k) for k in per])
         # frames are camera-major, so one waypoint's frames are not contiguous: group them by owner
+        # (a stable sort keeps each group in frame order, as _subset wants)
         doubt = doubt[np.argsort(owner[doubt], kind="stable")]
         again_points, first = np.unique(owner[doubt], return_index=True)
-        groups = [_subset(views, np.sort(f)) for f in np.split(doubt, first[1:])] if len(doubt) else []
+        groups = [_subset(views, f) for f in np.split(doubt, first[1:])] if len(doubt) else []
         total = n_frames + FULL_COST * len(doubt)
         weight = FULL_COST * len(doubt) // max(len(groups), 1)
         again = _render(service, groups, progress, n_frames, total, weight, cancel)
