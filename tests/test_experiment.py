@@ -201,7 +201,7 @@ def test_dask_local_cluster(tmp_path: Path) -> None:
 
 def test_dask_bad_address_is_a_one_line_error(tmp_path: Path, monkeypatch) -> None:
     pytest.importorskip("dask.distributed")
-    monkeypatch.setattr("mocpp_app.analysis.experiment.DASK_CONNECT_TIMEOUT", "1s")
+    monkeypatch.setenv("MOCPP_DASK_TIMEOUT", "1s")
     with pytest.raises(MocppError, match="cannot connect"):
         run_experiment(tiny_experiment(tmp_path), dask_address="tcp://127.0.0.1:1")
 

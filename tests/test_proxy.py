@@ -64,6 +64,29 @@ def test_refit_on_plans_fits_them_and_reuses_their_full_mesh_scores(relief):
         assert not ProxyRefit(plain).active  # no proxy: nothing to refit
 
 
+def test_refits_back_off_while_the_model_already_fits_the_front(relief, monkeypatch):
+    """A refit whose model in use was already within SETTLED_ERROR on the front doubles the wait
+    for the next one; one that was not (or had too few plans to fit) goes back to every."""
+    s, proxy = relief
+    with InspectionProblem(s, ModelSettings(resolution=64), proxy=proxy) as planning:
+        planning.calibrate_proxy(edges=6, seed=1)
+        rng = np.random.default_rng(5)
+        plans = [list(rng.choice(planning.grid.count, size=6, replace=False)) for _ in range(6)]
+        refit = ProxyRefit(planning, every=10)
+        monkeypatch.setattr(proxy_fit, "SETTLED_ERROR", 1.0)  # every model counts as settled
+        refit.refit(0, plans)
+        assert (refit.interval, refit.next_generation) == (20, 20)
+        assert not refit.due(19) and refit.due(20)
+        refit.refit(20, plans)
+        assert (refit.interval, refit.next_generation) == (40, 60)
+        assert planning.proxy_model["refits"][-1]["next_generation"] == 60
+        monkeypatch.setattr(proxy_fit, "SETTLED_ERROR", -1.0)  # none does
+        refit.refit(60, plans)
+        assert (refit.interval, refit.next_generation) == (10, 70)
+        refit.refit(70, plans[:2])  # too few plans to fit: no back-off either
+        assert (refit.interval, refit.next_generation) == (10, 80)
+
+
 def test_nsga2_refits_during_the_run_and_reports_the_final_models_scores(relief, monkeypatch):
     """NSGA-II on the proxy refits at generation 0 and every RECALIBRATE_EVERY, never at its last
     generation (a fit on the final front itself would flatter the reported difference); the

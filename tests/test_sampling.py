@@ -261,7 +261,7 @@ def test_plan_dask_refuses_an_unreachable_scheduler_in_one_line(tmp_path):
         capture_output=True,
         text=True,
         timeout=120,
-        env={**os.environ, "MOCPP_CACHE_DIR": str(tmp_path)},
+        env={**os.environ, "MOCPP_CACHE_DIR": str(tmp_path), "MOCPP_DASK_TIMEOUT": "2s"},
     )
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert "cannot connect to the Dask scheduler at tcp://127.0.0.1:9" in out.stderr

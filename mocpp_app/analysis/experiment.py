@@ -35,7 +35,6 @@ from mocpp_app.runs import now_iso, read_json, read_run_file, write_json_atomic
 
 EXPERIMENT_FORMAT = "mocpp-experiment/1"
 EXPERIMENT_FILE = "experiment.json"
-DASK_CONNECT_TIMEOUT = "15s"
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]+(\[[^\[\]/\\]*\])?$")
 
 
@@ -530,14 +529,11 @@ def _run_pool(todo: list[Job], processes: int, finish) -> None:
 
 
 def _run_dask(todo: list[Job], address: str, finish) -> None:
-    try:
-        from dask.distributed import Client, as_completed
-    except ImportError:
-        raise MocppError("--dask needs dask.distributed: pip install 'dask[distributed]'") from None
-    try:
-        client = Client(address, timeout=DASK_CONNECT_TIMEOUT)
-    except (OSError, TimeoutError, ValueError) as exc:
-        raise MocppError(f"cannot connect to the Dask scheduler at {address}: {exc}") from None
+    from mocpp_app.planners.sampling_dask import connect
+
+    client = connect(address)  # the one clear line when dask is missing or the scheduler is not there
+    from dask.distributed import as_completed
+
     try:
         futures = {}
         for job in todo:

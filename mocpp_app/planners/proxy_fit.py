@@ -8,6 +8,9 @@ in coverage score on a 2M-triangle scan's final front, about 0.005 too good on a
 front plans, under 0.009. So every RECALIBRATE_EVERY generations (and at generation 0) the current
 front is scored on the full mesh (rendering only edges not seen yet: most stay in the front and are
 needed by the final re-scoring anyway) and the model is refitted on the front's plans.
+Once the model in use already matched the front it was refitted on (worst error under
+SETTLED_ERROR of the area), the next refit waits twice as long: on a 2M-triangle scan the model
+settles within about 100 generations, and each refit renders the new front's edges on the full mesh.
 The search then ranks with the new model (the planner re-scores what it holds: the edges are cached,
 so that is cheap), and the scores a run reports as the proxy's are those of the model in use at its end.
 """
@@ -22,6 +25,7 @@ import numpy as np
 
 RECALIBRATE_EVERY = 50  # generations between refits of the proxy's area model on the front
 MIN_PLAN_SAMPLES = 4  # no refit on fewer front plans than this (the pre-search fit stays)
+SETTLED_ERROR = 0.0025  # model off by at most this (fraction of the area) on the front: back off
 
 
 class ProxyRefit:
@@ -33,13 +37,19 @@ class ProxyRefit:
         self.every = int(RECALIBRATE_EVERY if every is None else every)
         self.samples: dict[tuple, tuple[float, float, float]] = {}
         self.seconds = 0.0
+        self.interval = self.every  # generations until the next refit (doubles while settled)
+        self.next_generation = 0
 
     @property
     def active(self) -> bool:
         return getattr(self.problem, "proxy", None) is not None and self.every > 0
 
     def due(self, generation: int) -> bool:
-        return self.active and generation % self.every == 0
+        return self.active and generation >= self.next_generation
+
+    def _schedule(self, generation: int, settled: bool) -> None:
+        self.interval = self.interval * 2 if settled else self.every
+        self.next_generation = generation + max(1, self.interval)
 
     def refit(self, generation: int, genomes: Sequence[Sequence[int]]) -> bool:
         """Score `genomes` (the current front) on the full mesh (those not scored before) and refit
@@ -61,6 +71,7 @@ class ProxyRefit:
         y = np.array([r[2] for r in rows], dtype=float)
         if len(y) < MIN_PLAN_SAMPLES or not np.isfinite(x).all():
             self.seconds += time.perf_counter() - t0
+            self._schedule(generation, settled=False)
             return False
         (alpha, beta), *_ = np.linalg.lstsq(x, y, rcond=None)
         alpha, beta = round(float(np.clip(alpha, 0.0, 1.5)), 6), round(float(np.clip(beta, 0.0, 1.5)), 6)
@@ -68,6 +79,8 @@ class ProxyRefit:
         before = x @ [model.get("alpha", 1.0), model.get("beta", 1.0)] - y
         after = x @ [alpha, beta] - y
         self.seconds += time.perf_counter() - t0
+        worst_before = float(np.abs(before).max()) / total
+        self._schedule(generation, settled=worst_before <= SETTLED_ERROR)
         entry = {
             "generation": int(generation),
             "alpha": alpha,
@@ -75,8 +88,9 @@ class ProxyRefit:
             "plans": len(rows),
             "plans_scored_on_full": len(self.samples),
             "new_full_edges": full.visibility.edges_computed - edges_before,
-            "worst_abs_error_before": round(float(np.abs(before).max()) / total, 6),
+            "worst_abs_error_before": round(worst_before, 6),
             "worst_abs_error_after": round(float(np.abs(after).max()) / total, 6),
+            "next_generation": self.next_generation,
         }
         changed = (alpha, beta) != (model.get("alpha"), model.get("beta"))
         problem.proxy_model = {

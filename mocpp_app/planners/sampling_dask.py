@@ -12,13 +12,16 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import os
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
 from mocpp_app.errors import MocppError
 
-CONNECT_TIMEOUT = "15s"
+# How long to wait for a scheduler before saying it cannot be reached (dask retries until then).
+CONNECT_TIMEOUT_ENV = "MOCPP_DASK_TIMEOUT"
+DEFAULT_CONNECT_TIMEOUT = "15s"
 _ADDRESS: contextvars.ContextVar[str | None] = contextvars.ContextVar("mocpp_sampling_dask", default=None)
 _worker_problems: dict[tuple, Any] = {}  # in a Dask worker: problems by (mesh, model, engine)
 
@@ -68,13 +71,15 @@ def start_task(payload: tuple, si: int, q0) -> list[tuple]:
 
 
 def connect(address: str):
-    """A dask.distributed Client of the scheduler at `address` (one clear line if it cannot be had)."""
+    """A dask.distributed Client of the scheduler at `address` (one clear line if it cannot be had),
+    waiting up to $MOCPP_DASK_TIMEOUT (a Dask duration, default 15s) for it."""
     try:
         from dask.distributed import Client
     except ImportError:
         raise MocppError("--dask needs dask.distributed: pip install 'dask[distributed]'") from None
+    timeout = os.environ.get(CONNECT_TIMEOUT_ENV) or DEFAULT_CONNECT_TIMEOUT
     try:
-        return Client(address, timeout=CONNECT_TIMEOUT)
+        return Client(address, timeout=timeout)
     except (OSError, TimeoutError, ValueError) as exc:
         raise MocppError(f"cannot connect to the Dask scheduler at {address}: {exc}") from None
 
