@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from mocpp_app.bench._host import cpu_share_line, cpu_times
@@ -98,3 +99,23 @@ def test_suite_lists_and_runs_benchmarks_each_recording_its_section(tmp_path, ca
         "## `mocpp bench coverage --structure sphere --edges 1 --resolution 32`",
         "## `mocpp bench suite --only structure sphere --extra --edges 1 --resolution 32`",
     ]
+
+
+def test_bench_sampling_sets_our_plans_beside_the_papers_sample_plans():
+    """Per published sampling plan (manifold: scores 0.15, 0.28, 0.60), the cheapest plan of ours at
+    that score as the paper rounds it (<= score + 0.005), colliding plans left out; none when ours
+    never get there (with our best score); structures without published sampling plans: nothing."""
+    from mocpp_app.bench.sampling import _beside_the_paper
+    from mocpp_app.planners.base import PlannerResult, PlanRecord
+
+    def plan(score: float, energy: float, collisions: int = 0) -> PlanRecord:
+        return PlanRecord(np.zeros((2, 3)), None, score, energy, collisions)
+
+    plans = [plan(0.2849, 120.0), plan(0.27, 300.0), plan(0.1, 5.0, collisions=1), plan(0.59, 61.0)]
+    result = PlannerResult("sampling", {}, 0, plans, [], 0, 0.0)
+    lines = _beside_the_paper("manifold", result)
+    assert len(lines) == 3
+    assert lines[0].endswith("none (our best coverage score 0.270)")  # the colliding 0.1 does not count
+    assert lines[1].endswith("energy 120.00") and "(0.28, 106)" in lines[1]
+    assert lines[2].endswith("energy 61.00")
+    assert _beside_the_paper("sphere", result) == []

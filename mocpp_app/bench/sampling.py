@@ -167,6 +167,7 @@ def run(args) -> int:
                 f" best with coverage >= 0.995: {ok_e.min() if len(ok_e) else float('nan'):.2f};"
                 f" tour (before refinement) median {np.median([r['tour_energy'] for r in full]):.2f}"
             )
+        lines += _beside_the_paper(problem.structure.name, result)
         lines.append(_time_line(result.extra["per_f"]))
         lines += [
             f"plans {len(result.plans)} on_front {int(result.nondominated().sum())}",
@@ -180,6 +181,23 @@ def run(args) -> int:
         ]
     sys.stdout.write("\n".join(lines) + "\n")
     return 0
+
+
+def _beside_the_paper(structure: str, result) -> list[str]:
+    """Per sample plan the paper publishes for the sampling planner on this structure, the cheapest
+    plan of ours at that coverage score (scores rounded to two decimals, as the paper prints them)."""
+    from mocpp_app.analysis.report import PUBLISHED_SAMPLES, SAMPLE_ROUNDING
+
+    ours = [(p.coverage_score, p.energy) for p in result.plans if p.collisions == 0]
+    lines = []
+    for score, energy in PUBLISHED_SAMPLES.get(structure, {}).get("sampling", ()):
+        at = [e for c, e in ours if c <= score + SAMPLE_ROUNDING - 1e-9]
+        best = min((c for c, _ in ours), default=float("nan"))
+        mine = f"energy {min(at):.2f}" if at else f"none (our best coverage score {best:.3f})"
+        lines.append(
+            f"published sampling plan ({score:.2f}, {energy:g}): ours at coverage score {score:.2f}: {mine}"
+        )
+    return lines
 
 
 def _time_line(reports: list[dict]) -> str:
