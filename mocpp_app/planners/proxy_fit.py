@@ -25,7 +25,9 @@ import numpy as np
 
 RECALIBRATE_EVERY = 50  # generations between refits of the proxy's area model on the front
 MIN_PLAN_SAMPLES = 4  # no refit on fewer front plans than this (the pre-search fit stays)
-SETTLED_ERROR = 0.0025  # model off by at most this (fraction of the area) on the front: back off
+# Model off by at most this (fraction of the area) on the front it is refitted on: back off. Under
+# half the 0.01 a final front is held to; on the 2M-triangle scan refits end at 0.002-0.004 (bench dense).
+SETTLED_ERROR = 0.004
 
 
 class ProxyRefit:
