@@ -5,16 +5,25 @@ from __future__ import annotations
 import numpy as np
 
 
+def edge_vectors(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(edge vectors, edge lengths) of a path (m, 3) or a batch of paths (..., m, 3)."""
+    d = np.diff(np.asarray(points, dtype=np.float64), axis=-2)
+    return d, np.sqrt(np.einsum("...i,...i->...", d, d))
+
+
 def edge_lengths(points: np.ndarray) -> np.ndarray:
     """Lengths of the edges of a path (m, 3), or of a batch of paths (..., m, 3)."""
-    return np.linalg.norm(np.diff(np.asarray(points, dtype=np.float64), axis=-2), axis=-1)
+    return edge_vectors(points)[1]
 
 
 def turn_cosines(points: np.ndarray) -> np.ndarray:
     """cos of the angle between consecutive edges (1 where an edge has zero length); like
     edge_lengths, for one path or a batch."""
-    d = np.diff(np.asarray(points, dtype=np.float64), axis=-2)
-    n = np.linalg.norm(d, axis=-1)
+    return turn_cosines_of(*edge_vectors(points))
+
+
+def turn_cosines_of(d: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """turn_cosines from edge_vectors' (vectors, lengths)."""
     dots = np.einsum("...ij,...ij->...i", d[..., :-1, :], d[..., 1:, :])
     denom = n[..., :-1] * n[..., 1:]
     return np.where(denom > 0, dots / np.where(denom > 0, denom, 1.0), 1.0).clip(-1.0, 1.0)
@@ -29,5 +38,5 @@ def path_energy(points: np.ndarray, w_trans: float, w_rot: float) -> float:
 
 def path_energies(points: np.ndarray, w_trans: float, w_rot: float) -> np.ndarray:
     """path_energy of each path in a batch (..., m, 3) of equally long paths, m >= 1."""
-    lengths = edge_lengths(points).sum(axis=-1)
-    return w_trans * lengths + w_rot * (1.0 - turn_cosines(points)).sum(axis=-1)
+    d, n = edge_vectors(points)
+    return w_trans * n.sum(axis=-1) + w_rot * (1.0 - turn_cosines_of(d, n)).sum(axis=-1)

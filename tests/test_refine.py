@@ -208,3 +208,36 @@ def test_cli_bad_plan_id_or_file_is_one_line(run_file, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--plan-id" in err[0]
     assert not (tmp_path / "x.json").exists()
+
+
+@pytest.mark.parametrize("n", [2, 3, 5, 40])
+def test_incremental_pricing_equals_whole_path_energies(n):
+    """priced() takes each candidate's energy from the window around its change; it must give every
+    candidate kind the energy and the edge filter that the whole candidate path gives."""
+    from mocpp_app.energy import edge_lengths, path_energies
+
+    rng = np.random.default_rng(n)
+    points = np.round(np.cumsum(rng.normal(size=(n, 3)) * 3.0, axis=0), 4)
+    cands = rf.candidate_moves(points)
+    assert cands.size == n and {k for k, _ in cands.groups} >= ({"drop", "two_opt"} if n > 3 else set())
+    floor = 0.8
+    labels, paths, energies = rf.priced(cands, 0.1, 1.0, floor, np.inf)
+    want = {}
+    for kind, idx in cands.groups:
+        if idx.shape[1] < 2:
+            continue
+        pts = cands.table[idx]
+        e = path_energies(pts, 0.1, 1.0)
+        keep = edge_lengths(pts).min(axis=1) >= floor
+        for row, ok, energy in zip(idx, keep, e):
+            if ok:
+                want.setdefault((kind, row.tobytes()), []).append(energy)
+    got = {}
+    for kind, row, energy in zip(labels, paths, energies):
+        got.setdefault((kind, row.tobytes()), []).append(energy)
+    assert got.keys() == want.keys() and len(paths) == sum(map(len, want.values()))
+    for key, values in want.items():
+        assert np.allclose(sorted(got[key]), sorted(values), rtol=0, atol=1e-9)
+    assert list(energies) == sorted(energies)
+    below = float(np.median(energies)) if len(energies) else 0.0
+    assert all(e < below for e in rf.priced(cands, 0.1, 1.0, floor, below)[2])

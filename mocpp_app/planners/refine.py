@@ -5,10 +5,10 @@ Waypoints are positions: the grid is where a search starts, not a cage. Each ste
 candidate move of the current path at once (drop a waypoint, shortcut a run of waypoints, move a
 waypoint toward the line through its neighbours, cut a corner with two points, round a corner with
 3-6 points of a Bezier arc; 2-opt reversal and Or-opt relocation on the open path only when the local
-moves find nothing) and prices them with the energy model in one vectorised pass
-(`energy.path_energies`). The rendering of new edges is what costs, so candidates are ranked without
-it: `CoverageView` gives, from the current path's edge memo, the area only the edges a candidate
-removes see. Candidates that lose nothing come first (by energy saved), then the others by energy
+moves find nothing) and prices them with the energy model in one vectorised pass over the changed
+windows (`priced`). The rendering of new edges is what costs, so candidates are ranked without it:
+`CoverageView` gives, from the current path's edge memo, the area only the edges a candidate removes
+see. Candidates that lose nothing come first (by energy saved), then the others by energy
 saved per area they must see again. `batch` of them with stretches apart are scored per call by the
 real coverage engine at the problem's fidelity (`InspectionProblem.evaluate_many`: new edges render
 in one batch, known ones come from the memo), and every one that is cheaper, has no more collisions
@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocpp_app.coverage.cache import edge_key
-from mocpp_app.energy import edge_lengths, path_energies, path_energy
+from mocpp_app.energy import edge_lengths, edge_vectors, path_energy, turn_cosines_of
 from mocpp_app.errors import MocppError
 
 MOVE_KINDS = ("drop", "shortcut", "shift", "corner", "round", "two_opt", "or_opt")
@@ -100,6 +100,7 @@ class Candidates:
 
     table: np.ndarray  # (N + K, 3)
     groups: list[tuple[str, np.ndarray]]  # (kind, (C, m) int indices), equal m within a group
+    size: int  # N: table[:N] is the current path, in order
 
 
 def _round(points: np.ndarray) -> np.ndarray:
@@ -195,29 +196,26 @@ def candidate_moves(points: np.ndarray, kinds: tuple[str, ...] = MOVE_KINDS) -> 
         groups.append(("shift", idx))
 
     # 2-opt on the open path: reverse idx[a:b] (b - a >= 2; a = 0 or b = n reverses an end)
-    pairs = (
-        []
-        if "two_opt" not in kinds
-        else [(a, b) for a in range(n) for b in range(a + 2, min(n, a + TWO_OPT_SPAN) + 1) if b - a < n]
-    )
-    if pairs:
-        ab = np.asarray(pairs)
+    if "two_opt" in kinds:
+        a, b = (v.ravel() for v in np.meshgrid(np.arange(n), np.arange(n + 1), indexing="ij"))
+        keep = (b >= a + 2) & (b <= np.minimum(n, a + TWO_OPT_SPAN)) & (b - a < n)
+        ab = np.stack([a[keep], b[keep]], axis=1)  # a-major, as the moves are listed everywhere
+    if "two_opt" in kinds and len(ab):
         j = np.arange(n)[None]
         lo, hi = ab[:, :1], ab[:, 1:]
         groups.append(("two_opt", np.where((j >= lo) & (j < hi), lo + hi - 1 - j, j)))
 
     # Or-opt: move the run idx[i:i+s] (forward or reversed) to gap p of the remaining path
     for s in range(1, min(OR_OPT_SEGMENT, n - 1) + 1) if "or_opt" in kinds else ():
-        combos = [
-            (i, p, rev)
-            for i in range(n - s + 1)
-            for p in range(max(0, i - OR_OPT_SPAN), min(n - s, i + OR_OPT_SPAN) + 1)
-            if p != i
-            for rev in ((0, 1) if s > 1 else (0,))
-        ]
-        if not combos:
+        i, p = (v.ravel() for v in np.meshgrid(np.arange(n - s + 1), np.arange(n - s + 1), indexing="ij"))
+        keep = (p != i) & (np.abs(p - i) <= OR_OPT_SPAN)
+        revs = (0, 1) if s > 1 else (0,)
+        c = np.stack(  # (i, p, rev), i-major then p then rev
+            [np.repeat(i[keep], len(revs)), np.repeat(p[keep], len(revs)), np.tile(revs, int(keep.sum()))],
+            axis=1,
+        )
+        if not len(c):
             continue
-        c = np.asarray(combos)
         i, p, rev = c[:, :1], c[:, 1:2], c[:, 2:]
         j = np.arange(n)[None]
         q = j - p
@@ -227,26 +225,59 @@ def candidate_moves(points: np.ndarray, kinds: tuple[str, ...] = MOVE_KINDS) -> 
         groups.append(("or_opt", idx))
 
     table = np.concatenate([points, *new_points]) if new_points else points
-    return Candidates(table, [(kind, idx) for kind, idx in groups if kind in kinds])
+    return Candidates(table, [(kind, idx) for kind, idx in groups if kind in kinds], n)
 
 
 def priced(cands: Candidates, w_trans: float, w_rot: float, min_edge: float, below: float):
     """(kind, index array) of every candidate whose path energy is below `below`, cheapest first, with
-    its path energy; candidates with an edge shorter than `min_edge` are left out."""
+    its path energy; candidates with an edge shorter than `min_edge` are left out.
+
+    Incremental: a candidate equals the current path but for one stretch, so its energy is the
+    current path's minus that of the current window around the stretch plus that of its own window
+    (two unchanged waypoints of context either side carry every edge and turn the change touches).
+    Only the windows' points are gathered: pricing stays linear in the candidates, not candidates x
+    path length (the whole paths made refinement quadratic as plans grew)."""
+    n, table = cands.size, cands.table
+    d, length = edge_vectors(table[:n])
+    turn = 1.0 - turn_cosines_of(d, length)  # at waypoints 1..n-2
+    edge_sum = np.r_[0.0, np.cumsum(length)]
+    turn_sum = np.r_[0.0, np.cumsum(turn)]
+    base = w_trans * edge_sum[-1] + w_rot * turn_sum[-1]
+    shortest_before = np.r_[np.inf, np.minimum.accumulate(length)]  # [a]: over edges 0..a-1
+    shortest_after = np.r_[np.minimum.accumulate(length[::-1])[::-1], np.inf]  # [b]: edges b..n-2
     kinds, paths, energies = [], [], []
     for kind, idx in cands.groups:
         if len(idx) == 0 or idx.shape[1] < 2:
             continue
-        rows = max(1, CHUNK_ELEMENTS // idx.shape[1])
+        m = idx.shape[1]
+        k = min(m, n)
+        rows = max(1, CHUNK_ELEMENTS // m)
         for start in range(0, len(idx), rows):
             block = idx[start : start + rows]
-            pts = cands.table[block]
-            e = path_energies(pts, w_trans, w_rot)
-            ok = (e < below) & (edge_lengths(pts).min(axis=1) >= min_edge)
-            for r in np.flatnonzero(ok):
-                kinds.append(kind)
-                paths.append(block[r])
-                energies.append(e[r])
+            head = block[:, :k] != np.arange(k)
+            pre = np.where(head.any(axis=1), head.argmax(axis=1), k)
+            tail = block[:, m - k :][:, ::-1] != np.arange(n - 1, n - k - 1, -1)
+            suf = np.minimum(np.where(tail.any(axis=1), tail.argmax(axis=1), k), k - pre)
+            a = np.maximum(pre - 2, 0)
+            end_q = np.minimum(m - suf + 2, m)  # the candidate's window is its [a, end_q)
+            end_c = np.minimum(n - suf + 2, n)  # the current path's is its [a, end_c)
+            width = end_q - a
+            cols = np.minimum(a[:, None] + np.arange(int(width.max())), end_q[:, None] - 1)
+            window = table[np.take_along_axis(block, cols, axis=1)]  # the last point repeated: no cost
+            wd, wl = edge_vectors(window)
+            own = w_trans * wl.sum(axis=1) + w_rot * (1.0 - turn_cosines_of(wd, wl)).sum(axis=1)
+            cur_part = w_trans * (edge_sum[end_c - 1] - edge_sum[a]) + w_rot * (
+                turn_sum[np.maximum(end_c - 2, a)] - turn_sum[a]
+            )
+            e = base - cur_part + own
+            wl[np.arange(wl.shape[1])[None] >= (width - 1)[:, None]] = np.inf  # the repeats' edges
+            shortest = np.minimum(
+                np.minimum(shortest_before[a], shortest_after[end_c - 1]), wl.min(axis=1, initial=np.inf)
+            )
+            ok = np.flatnonzero((e < below) & (shortest >= min_edge))
+            kinds += [kind] * len(ok)
+            paths += list(block[ok])
+            energies += e[ok].tolist()
     energies = np.asarray(energies, dtype=float)
     order = np.argsort(energies, kind="stable")
     return [kinds[k] for k in order], [paths[k] for k in order], energies[order]
