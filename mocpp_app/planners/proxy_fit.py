@@ -6,11 +6,12 @@ front's plans are not like those: longer, their unions larger, and chosen becaus
 are good (so where the proxy flatters them). Fitted on random edges, the model was off by up to 0.016
 in coverage score on a 2M-triangle scan's final front, about 0.005 too good on average; fitted on
 front plans, under 0.009. So every RECALIBRATE_EVERY generations (and at generation 0) the current
-front is scored on the full mesh (rendering only edges not seen yet: most stay in the front and are
-needed by the final re-scoring anyway) and the model is refitted on the front's plans.
+front is scored on the full mesh (rendering only edges not seen yet; the final re-scoring reuses
+those still in the front) and the model is refitted on the front's plans.
 Once the model in use already matched the front it was refitted on (worst error under
-SETTLED_ERROR of the area), the next refit waits twice as long: on a 2M-triangle scan the model
-settles within about 100 generations, and each refit renders the new front's edges on the full mesh.
+SETTLED_ERROR of the area), the next refit waits twice as long (each refit renders the new front's
+edges on the full mesh: 117 s of a 2M-triangle scan's 507 s search, bench dense). On that scan the
+model stays 0.003-0.007 off after generation 100, so it backs off once (at 100) and the refits go on.
 The search then ranks with the new model (the planner re-scores what it holds: the edges are cached,
 so that is cheap), and the scores a run reports as the proxy's are those of the model in use at its end.
 """
@@ -25,8 +26,8 @@ import numpy as np
 
 RECALIBRATE_EVERY = 50  # generations between refits of the proxy's area model on the front
 MIN_PLAN_SAMPLES = 4  # no refit on fewer front plans than this (the pre-search fit stays)
-# Model off by at most this (fraction of the area) on the front it is refitted on: back off. Under
-# half the 0.01 a final front is held to; on the 2M-triangle scan refits end at 0.002-0.004 (bench dense).
+# Model off by at most this (fraction of the area) on the front it is refitted on: back off (under half
+# the 0.01 a final front is held to).
 SETTLED_ERROR = 0.004
 
 
