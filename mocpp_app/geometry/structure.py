@@ -250,6 +250,11 @@ def counts_line(counts: dict[str, int], label: str) -> str | None:
     return f"warning: {label}: {'; '.join(said)}{tail}; `mocpp info --structure` lists every count"
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
 @dataclass(frozen=True, eq=False)
 class Structure:
     """A validated triangle mesh (z up, metres) with the derived quantities the model uses.
@@ -293,24 +298,25 @@ class Structure:
     def area(self) -> float:
         return float(self.face_areas.sum())
 
-    @property
+    # The box is read per evaluated plan (the collision penalty): computed once, read-only.
+    @cached_property
     def bounds(self) -> np.ndarray:
-        return np.array([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+        return _read_only(np.array([self.vertices.min(axis=0), self.vertices.max(axis=0)]))
 
-    @property
+    @cached_property
     def extents(self) -> np.ndarray:
-        return np.ptp(self.vertices, axis=0)
+        return _read_only(self.bounds[1] - self.bounds[0])
 
-    @property
+    @cached_property
     def centre(self) -> np.ndarray:
         """Centre of the bounding box: the horizontal camera faces it."""
-        return self.bounds.mean(axis=0)
+        return _read_only(self.bounds.mean(axis=0))
 
-    @property
+    @cached_property
     def base_z(self) -> float:
-        return float(self.vertices[:, 2].min())
+        return float(self.bounds[0, 2])
 
-    @property
+    @cached_property
     def longest_side(self) -> float:
         return float(self.extents.max())
 
