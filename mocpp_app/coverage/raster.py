@@ -28,9 +28,10 @@ ties):
   passes, so back faces, depth ties and the near/far clip behave exactly as in ``single``.
 
 Quality limits (coverage/views.py: max incidence, max GSD) are applied per fragment in every mode, by
-programs made on first use (the unlimited programs stay as they are): the vertex shader passes the
-world position and the piece's face normal (a flat attribute: the vertex buffer is a triangle soup),
-the fragment shader gets distance along the ray and incidence from the camera position. ``single``,
+programs made on first use (the unlimited programs stay as they are): the vertex shader passes, flat,
+the piece's plane distance from the eye, its normal in view space and its counting ball (the normal is
+a per-vertex attribute: the vertex buffer is a triangle soup); the fragment shader intersects its
+pixel's ray with that plane (QUALITY_RULE). ``single``,
 ``culled`` and ``readback`` write ID 0 (nothing) where the nearest fragment does not count, but its
 depth always (it still hides what is behind it); ``prepass`` marks only counting fragments, and
 pays for the rule only on pieces the counting ball cuts (SPLIT_VERTEX_SHADER: pieces wholly inside
@@ -113,8 +114,12 @@ void main() {
 # distance r counts when cos(incidence) = d / r >= cos_max and r x gsd_scale / cos <= max_gsd, i.e.
 # r^2 <= d^2 / cos_max^2 and r^2 <= max_gsd x d / gsd_scale: a ball around the eye whose radius is
 # constant per triangle. The vertex shader computes it from the piece's normal (flat outputs); a
-# fragment gets r^2 from its window position and depth (the view depth), without smooth varyings
-# (measured on llvmpipe, sphere prepass: interpolating the world position cost 30-60 % per frame).
+# fragment gets r^2 from its window position alone: the ray through the pixel, (s, -1) in view space,
+# meets the triangle's plane at r^2 = d^2 (1 + |s|^2) / (n_v . (s, -1))^2 with n_v the view-space
+# normal, so the rule is d^2 (1 + |s|^2) <= rho^2 (n_v . (s, -1))^2, without a division and without
+# the fragment's depth (measured on llvmpipe, manifold: limits' extra cost per frame 1.14-1.19x from
+# the window depth, 1.10-1.12x this way, same covered sets; interpolating the world position cost
+# 30-60 % per frame on the sphere).
 # inv_cos2 = 1 / cos_max^2 (0: no incidence limit); gsd_ratio = max_gsd / gsd_scale (0: no GSD
 # limit); gsd_scale = 1000 x the pixel angle (mm per m); pix_tan = 2 tan(fov/2) / pixels per axis.
 QUALITY_VERTEX_SHADER = """
@@ -123,10 +128,12 @@ in vec3 in_position;
 in vec3 in_normal;
 uniform mat4 mvp;
 uniform vec3 eye;
+uniform mat3 view_rot;
 uniform float inv_cos2;
 uniform float gsd_ratio;
 flat out float rho2;
 flat out float plane_d;
+flat out vec3 view_normal;
 invariant gl_Position;
 void main() {
     float d = abs(dot(in_position - eye, in_normal));
@@ -135,21 +142,28 @@ void main() {
     if (gsd_ratio > 0.0) r2 = min(r2, gsd_ratio * d);
     rho2 = r2;
     plane_d = d;
+    view_normal = view_rot * in_normal;
     gl_Position = mvp * vec4(in_position, 1.0);
 }
 """
-# r^2 = z^2 (1 + x'^2 + y'^2) with (x', y') the pixel's view-space slope and z its view depth, from
-# the window depth the depth test uses anyway (gl_FragCoord.w would need one more interpolant).
+# s: the pixel's view-space slope. counts() is the rule (rho2 > 0: an eye in the plane sees nothing);
+# ray_r2() the squared distance itself (best_gsd's GSD).
 QUALITY_RULE = """
 uniform vec2 pix_tan;
 uniform vec2 tan_half;
-uniform vec3 depth_k;
 flat in float rho2;
 flat in float plane_d;
+flat in vec3 view_normal;
+vec2 slope() { return gl_FragCoord.xy * pix_tan - tan_half; }
+bool counts() {
+    vec2 s = slope();
+    float c = dot(view_normal.xy, s) - view_normal.z;
+    return rho2 > 0.0 && plane_d * plane_d * (1.0 + dot(s, s)) <= rho2 * c * c;
+}
 float ray_r2() {
-    vec2 s = gl_FragCoord.xy * pix_tan - tan_half;
-    float z = depth_k.x / (depth_k.y - gl_FragCoord.z * depth_k.z);
-    return z * z * (1.0 + dot(s, s));
+    vec2 s = slope();
+    float c = dot(view_normal.xy, s) - view_normal.z;
+    return plane_d * plane_d * (1.0 + dot(s, s)) / max(c * c, 1e-30);
 }
 """
 QUALITY_ID_FRAGMENT_SHADER = (
@@ -160,7 +174,7 @@ out uint face_id;
 """
     + QUALITY_RULE
     + """
-void main() { face_id = ray_r2() <= rho2 ? uint(gl_PrimitiveID) + id_offset + 1u : 0u; }
+void main() { face_id = counts() ? uint(gl_PrimitiveID) + id_offset + 1u : 0u; }
 """
 )
 QUALITY_MARK_FRAGMENT_SHADER = (
@@ -176,8 +190,8 @@ layout(std430, binding = 2) buffer Best { uint best[]; };
     + QUALITY_RULE
     + """
 void main() {
+    if (!counts()) return;
     float r2 = ray_r2();
-    if (r2 > rho2) return;
     uint j = uint(gl_PrimitiveID) + id_offset;
     uint m = 1u << (j & 31u);
     if ((bits[j >> 5] & m) == 0u) atomicOr(bits[j >> 5], m);
@@ -200,7 +214,7 @@ layout(std430, binding = 1) buffer Seen { uint bits[]; };
     + QUALITY_RULE
     + """
 void main() {
-    if (ray_r2() > rho2) return;
+    if (!counts()) return;
     uint j = uint(gl_PrimitiveID) + id_offset;
     uint m = 1u << (j & 31u);
     if ((bits[j >> 5] & m) == 0u) atomicOr(bits[j >> 5], m);
@@ -214,8 +228,8 @@ void main() {
 # marking pass is drawn twice, each draw keeping one class (the others collapse to a point outside
 # the clip volume): class 0 with the unlimited marking shader, class 1 with the rule; class 2 is not
 # marked (the depth pass drew it: it still hides). Marking is a union, so draw order cannot matter.
-# The margin (1e-3 of r^2) is far above the rule's float error (view depth from the window depth:
-# 1e-5 of r^2 at the far plane), so the covered set is the per-fragment rule's (tests/test_quality.py
+# The margin (1e-3 of r^2) is far above the rule's float error (float32 plane distance and slope:
+# about 1e-6 of r^2), so the covered set is the per-fragment rule's (tests/test_quality.py
 # checks they are identical). Measured on llvmpipe, sphere: +78 % per frame -> +7 %.
 # The ID-buffer modes keep the rule on every fragment: splitting their one pass into three draws
 # changes which fragment wins an exact depth tie (13 faces on 20 ssiv edges), and a veto pass after
@@ -227,11 +241,13 @@ in vec3 in_normal;
 in vec4 in_ball;
 uniform mat4 mvp;
 uniform vec3 eye;
+uniform mat3 view_rot;
 uniform float inv_cos2;
 uniform float gsd_ratio;
 uniform int keep;
 flat out float rho2;
 flat out float plane_d;
+flat out vec3 view_normal;
 invariant gl_Position;
 float ball(float d) {
     float r2 = 3.0e38;
@@ -243,6 +259,7 @@ void main() {
     float d = abs(dot(in_position - eye, in_normal));
     rho2 = ball(d);
     plane_d = d;
+    view_normal = view_rot * in_normal;
     float rc = ball(abs(dot(in_ball.xyz - eye, in_normal)));
     float c = distance(in_ball.xyz, eye);
     float hi = c + in_ball.w;
@@ -469,20 +486,18 @@ class RasterEngine:
 
     @staticmethod
     def _set_quality(program, views: CameraViews, want_gsd: bool = False) -> None:
-        """The uniforms of a limited program that stay the same for every pose of `views` (the eye is
-        set per frame)."""
+        """The uniforms of a limited program that stay the same for every pose of `views` (the eye and
+        the view rotation are set per frame: _set_pose)."""
         prog = program[0]
         max_inc, max_gsd = views.limits
         scale = 1000.0 * views.camera.pixel_angle
         w, h = views.camera.size
         t = (views.camera.tan_half_fov, views.camera.tan_half_v)
-        n, f = views.camera.near, views.camera.far
         values = {
             "inv_cos2": float(np.cos(np.radians(max_inc))) ** -2 if max_inc > 0 else 0.0,
             "gsd_ratio": float(max_gsd) / scale,
             "pix_tan": (2.0 * t[0] / w, 2.0 * t[1] / h),
             "tan_half": t,
-            "depth_k": (n * f, f, f - n),  # view depth from window depth: n f / (f - z (f - n))
             "gsd_scale": scale,
             "want_gsd": int(want_gsd),
         }
@@ -491,10 +506,16 @@ class RasterEngine:
                 prog[name].value = value
 
     @staticmethod
-    def _set_eye(programs, eye: np.ndarray) -> None:
-        value = tuple(float(v) for v in eye)
+    def _set_pose(programs, group: CameraViews, k: int) -> None:
+        """The per-frame uniforms of limited programs: the eye, and the view rotation (rows right,
+        up, -forward as in look_at; column-major for GLSL) that turns normals into view space."""
+        eye = tuple(float(v) for v in group.eyes[k])
+        rotation = look_at(group.eyes[k], group.forward[k], group.up[k])[:3, :3]
+        columns = tuple(float(v) for v in rotation.T.ravel())
         for prog, _ in programs:
-            prog["eye"].value = value
+            prog["eye"].value = eye
+            if "view_rot" in prog:  # optimised out where no fragment applies the rule
+                prog["view_rot"].value = columns
 
     def _target(self, size: int | tuple[int, int]):
         """Depth (and ID) targets of an image `size` (width, height), or n for n x n."""
@@ -570,7 +591,7 @@ class RasterEngine:
                 fbo.use()
                 self._bits.bind_to_storage_buffer(1)
                 if group.limited:
-                    self._set_eye(programs, group.eyes[k])
+                    self._set_pose(programs, group, k)
                 if self.mode == "prepass":
                     fbo.clear(depth=1.0)
                     self._draw(self._depth, mvp, runs, self._passes)
@@ -612,7 +633,7 @@ class RasterEngine:
                 fbo.use()
                 fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
                 if group.limited:
-                    self._set_eye(programs, group.eyes[k])
+                    self._set_pose(programs, group, k)
                 self._draw_all(programs, mvp, runs)
                 raw = fbo.read(viewport=(x0, y0, x1 - x0, y1 - y0), components=1, dtype=self._id_dtype)
                 image = np.frombuffer(raw, dtype=self._id_dtype)  # native order, as GL writes
@@ -648,7 +669,7 @@ class RasterEngine:
                 fbo.use()
                 self._bits.bind_to_storage_buffer(1)
                 best.bind_to_storage_buffer(2)
-                self._set_eye([mark], group.eyes[k])
+                self._set_pose([mark], group, k)
                 fbo.clear(depth=1.0)
                 self._draw(self._depth, mvp, runs, passes)
                 ctx.depth_func = "=="
