@@ -198,10 +198,11 @@ def run(args) -> int:
 BENCH_LIMITS = (60.0, 8.0)
 
 
-def limits_cost(engine, a, b, cameras, centre, spacing: float, limits, reps: int = 2) -> tuple[float, float]:
+def limits_cost(engine, a, b, cameras, centre, spacing: float, limits, reps: int = 5) -> tuple[float, float]:
     """CPU seconds of the engine on the same edges' views without and with the quality limits,
     interleaved edge by edge, each the sum over edges of the fastest of `reps` (a ratio that holds
-    on a loaded machine: other processes' time is not counted)."""
+    on a loaded machine: other processes' time is not counted; with 2 reps the manifold's ratio
+    varied 1.13-1.18 between runs minutes apart on an idle host)."""
     pairs = [
         tuple(edge_views(p, q, cameras, centre, spacing, lim) for lim in ((0.0, 0.0), tuple(limits)))
         for p, q in zip(a, b)
