@@ -117,9 +117,10 @@ void main() {
 # fragment gets r^2 from its window position alone: the ray through the pixel, (s, -1) in view space,
 # meets the triangle's plane at r^2 = d^2 (1 + |s|^2) / (n_v . (s, -1))^2 with n_v the view-space
 # normal, so the rule is d^2 (1 + |s|^2) <= rho^2 (n_v . (s, -1))^2, without a division and without
-# the fragment's depth (measured on llvmpipe, manifold: limits' extra cost per frame 1.14-1.19x from
-# the window depth, 1.10-1.12x this way, same covered sets; interpolating the world position cost
-# 30-60 % per frame on the sphere).
+# the fragment's depth (measured on llvmpipe, manifold, both rules in one process, 6 repetitions:
+# limits' extra cost per frame 1.14-1.19x from the window depth, 1.10-1.12x this way, same covered
+# sets; `bench coverage` gives 1.15-1.16x; interpolating the world position cost 30-60 % per frame
+# on the sphere).
 # inv_cos2 = 1 / cos_max^2 (0: no incidence limit); gsd_ratio = max_gsd / gsd_scale (0: no GSD
 # limit); gsd_scale = 1000 x the pixel angle (mm per m); pix_tan = 2 tan(fov/2) / pixels per axis.
 QUALITY_VERTEX_SHADER = """
