@@ -75,3 +75,17 @@ def test_a_local_mesh_file_may_be_larger_than_an_upload(tmp_path):
     assert load_structure(path).triangles == len(sphere.faces)
     with pytest.raises(MocppError, match="byte limit"):
         structure_from_bytes(padded, "big.stl")
+
+
+def test_the_box_is_computed_once_and_cannot_be_changed_by_a_caller():
+    """bounds, extents and centre are cached (the collision penalty reads them per evaluated plan),
+    so they are read-only: a caller padding them in place would shift every later reader's box."""
+    s = load_structure("manifold")
+    v = s.vertices
+    assert np.array_equal(s.bounds, [v.min(axis=0), v.max(axis=0)])
+    assert np.array_equal(s.extents, np.ptp(v, axis=0)) and s.longest_side == float(np.ptp(v, axis=0).max())
+    assert s.base_z == float(v[:, 2].min()) and np.allclose(s.centre, v.min(axis=0) / 2 + v.max(axis=0) / 2)
+    assert s.bounds is s.bounds  # computed once
+    for box in (s.bounds, s.extents, s.centre):
+        with pytest.raises(ValueError):
+            box[0] += 1.0
