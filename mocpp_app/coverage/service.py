@@ -186,6 +186,12 @@ def describe_exit(procs: list) -> str:
     """Why a pool broke, from its workers' exit codes. When one worker dies the executor terminates
     the others (SIGTERM), so a code other than that one names the cause."""
     codes = [(p.pid, p.exitcode) for p in procs]
+    deadline = time.monotonic() + 1.0
+    while any(c is None for _, c in codes) and time.monotonic() < deadline:
+        # The executor's manager thread may be reaping the same worker: its exit code is set a moment
+        # after our own poll found nothing (a killed worker then went unnamed: seen once in a CI run).
+        time.sleep(0.05)
+        codes = [(p.pid, p.exitcode) for p in procs]
     cause = [c for c in codes if c[1] is not None and c[1] != -signal.SIGTERM]
     if not cause:
         if any(c[1] is None for c in codes) or not codes:  # reaped by someone else: code unknown
