@@ -38,5 +38,9 @@ def path_energy(points: np.ndarray, w_trans: float, w_rot: float) -> float:
 
 def path_energies(points: np.ndarray, w_trans: float, w_rot: float) -> np.ndarray:
     """path_energy of each path in a batch (..., m, 3) of equally long paths, m >= 1."""
-    d, n = edge_vectors(points)
+    return energies_of_edges(*edge_vectors(points), w_trans, w_rot)
+
+
+def energies_of_edges(d: np.ndarray, n: np.ndarray, w_trans: float, w_rot: float) -> np.ndarray:
+    """path_energies from edge_vectors' (vectors, lengths), for callers that need the lengths too."""
     return w_trans * n.sum(axis=-1) + w_rot * (1.0 - turn_cosines_of(d, n)).sum(axis=-1)

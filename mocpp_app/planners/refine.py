@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocpp_app.coverage.cache import edge_key
-from mocpp_app.energy import edge_lengths, edge_vectors, path_energy, turn_cosines_of
+from mocpp_app.energy import edge_lengths, edge_vectors, energies_of_edges, path_energy, turn_cosines_of
 from mocpp_app.errors import MocppError
 
 MOVE_KINDS = ("drop", "shortcut", "shift", "corner", "round", "two_opt", "or_opt")
@@ -199,11 +199,10 @@ def candidate_moves(points: np.ndarray, kinds: tuple[str, ...] = MOVE_KINDS) -> 
     if "two_opt" in kinds:
         a, b = (v.ravel() for v in np.meshgrid(np.arange(n), np.arange(n + 1), indexing="ij"))
         keep = (b >= a + 2) & (b <= np.minimum(n, a + TWO_OPT_SPAN)) & (b - a < n)
-        ab = np.stack([a[keep], b[keep]], axis=1)  # a-major, as the moves are listed everywhere
-    if "two_opt" in kinds and len(ab):
-        j = np.arange(n)[None]
-        lo, hi = ab[:, :1], ab[:, 1:]
-        groups.append(("two_opt", np.where((j >= lo) & (j < hi), lo + hi - 1 - j, j)))
+        if keep.any():  # a-major, as the moves are listed everywhere
+            lo, hi = a[keep][:, None], b[keep][:, None]
+            j = np.arange(n)[None]
+            groups.append(("two_opt", np.where((j >= lo) & (j < hi), lo + hi - 1 - j, j)))
 
     # Or-opt: move the run idx[i:i+s] (forward or reversed) to gap p of the remaining path
     for s in range(1, min(OR_OPT_SEGMENT, n - 1) + 1) if "or_opt" in kinds else ():
@@ -239,7 +238,7 @@ def priced(cands: Candidates, w_trans: float, w_rot: float, min_edge: float, bel
     path length (the whole paths made refinement quadratic as plans grew)."""
     n, table = cands.size, cands.table
     d, length = edge_vectors(table[:n])
-    turn = 1.0 - turn_cosines_of(d, length)  # at waypoints 1..n-2
+    turn = 1.0 - turn_cosines_of(d, length)  # at waypoints 1..n-2 (prefix sums: any window's part)
     edge_sum = np.r_[0.0, np.cumsum(length)]
     turn_sum = np.r_[0.0, np.cumsum(turn)]
     base = w_trans * edge_sum[-1] + w_rot * turn_sum[-1]
@@ -265,7 +264,7 @@ def priced(cands: Candidates, w_trans: float, w_rot: float, min_edge: float, bel
             cols = np.minimum(a[:, None] + np.arange(int(width.max())), end_q[:, None] - 1)
             window = table[np.take_along_axis(block, cols, axis=1)]  # the last point repeated: no cost
             wd, wl = edge_vectors(window)
-            own = w_trans * wl.sum(axis=1) + w_rot * (1.0 - turn_cosines_of(wd, wl)).sum(axis=1)
+            own = energies_of_edges(wd, wl, w_trans, w_rot)
             cur_part = w_trans * (edge_sum[end_c - 1] - edge_sum[a]) + w_rot * (
                 turn_sum[np.maximum(end_c - 2, a)] - turn_sum[a]
             )
