@@ -10,7 +10,7 @@ front is scored on the full mesh (rendering only edges not seen yet; the final r
 those still in the front) and the model is refitted on the front's plans.
 Once the model in use already matched the front it was refitted on (worst error under
 SETTLED_ERROR of the area), the next refit waits twice as long (each refit renders the new front's
-edges on the full mesh: 117 s of a 2M-triangle scan's 507 s search, bench dense). On that scan the
+edges on the full mesh: 95 s of a 2M-triangle scan's 256 s search, bench dense). On that scan the
 model stays 0.003-0.007 off after generation 100, so it backs off once (at 100) and the refits go on.
 The search then ranks with the new model (the planner re-scores what it holds: the edges are cached,
 so that is cheap), and the scores a run reports as the proxy's are those of the model in use at its end.
