@@ -129,6 +129,21 @@ def test_sweeps_multiply_treatments() -> None:
 
 
 # -- scheduling and resume -----------------------------------------------------------------------------
+def test_resume_skips_finished_runs_of_a_preset_treatment(tmp_path: Path) -> None:
+    """operators=published turns refinement off in the run (and its file), although the treatment's
+    resolved parameters hold the default refine=True: the finished run must still count as done."""
+    needs_runner()
+    treatment = parse_treatment("nsga2[operators=published,pop_size=4,generations=1]")
+    assert treatment.params["refine"] is True
+    first = run_experiment(tiny_experiment(tmp_path, [treatment], runs=1), processes=1)
+    assert not first[0].skipped and first[0].error is None
+    assert read_run_file(first[0].path)["planner"]["params"]["refine"] is False
+    mtime = first[0].path.stat().st_mtime_ns
+    again = run_experiment(tiny_experiment(tmp_path, [treatment], runs=1), processes=1)
+    assert again[0].skipped
+    assert first[0].path.stat().st_mtime_ns == mtime
+
+
 def test_runs_are_written_and_resume_skips_finished(tmp_path: Path) -> None:
     needs_runner()
     exp = tiny_experiment(tmp_path)

@@ -254,8 +254,7 @@ def run_job(job: Job, callback=None) -> dict[str, Any]:
     from mocpp_app.planners.base import Termination
     from mocpp_app.planners.runner import execute
 
-    if job.planner_module:
-        importlib.import_module(job.planner_module)
+    _planner_class(job)  # registers a planner defined outside mocpp
     problem = _problem_for(job)
     termination = Termination(**job.termination)
     _, run = execute(problem, job.planner, dict(job.params), job.seed, termination, callback)
@@ -263,12 +262,23 @@ def run_job(job: Job, callback=None) -> dict[str, Any]:
     return run
 
 
+def _planner_class(job: Job):
+    """The job's planner class (a planner defined outside mocpp is imported first)."""
+    from mocpp_app.planners import get_planner
+
+    if job.planner_module:
+        importlib.import_module(job.planner_module)
+    return get_planner(job.planner)
+
+
 def run_path(out: Path, treatment: str, index: int) -> Path:
     return Path(out) / "runs" / treatment / f"{index}.json"
 
 
 def run_is_complete(path: Path, job: Job) -> bool:
-    """A finished run of this very job: readable, not cancelled, same planner, params and seed."""
+    """A finished run of this very job: readable, not cancelled, same planner, params and seed. The
+    params compared are those the run uses (`Planner.run_params`: with operators=published the preset
+    overrides the treatment's refine and mutation), as its file records them."""
     if not path.is_file():
         return False
     try:
@@ -277,7 +287,7 @@ def run_is_complete(path: Path, job: Job) -> bool:
         return False
     planner = run["planner"]
     written = planner.get("params") or {}
-    wanted = _jsonable(job.params)
+    wanted = _jsonable(_planner_class(job).run_params(job.params))
     return (
         not run.get("cancelled", False)
         and planner.get("name") == job.planner

@@ -244,6 +244,13 @@ class Planner(ABC):
             raise MocppError(f"{cls.name} has no parameter(s) {', '.join(sorted(unknown))}")
         return {n: (p.parse(given[n]) if n in given else p.default) for n, p in known.items()}
 
+    @classmethod
+    def run_params(cls, given: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The parameters a run with `given` uses, as its run file records them: resolve_params, then
+        whatever the planner derives from them (a preset overriding other parameters). A resumed
+        experiment compares a run file against these, not against the parameters asked for."""
+        return cls.resolve_params(given)
+
     @abstractmethod
     def solve(
         self,

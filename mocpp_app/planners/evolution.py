@@ -15,7 +15,14 @@ from typing import Any
 import moocore
 import numpy as np
 
-from mocpp_app.planners.base import PlannerResult, PlanRecord, Progress, ProgressCallback, Termination
+from mocpp_app.planners.base import (
+    Planner,
+    PlannerResult,
+    PlanRecord,
+    Progress,
+    ProgressCallback,
+    Termination,
+)
 from mocpp_app.planners.operators import Mutation, random_plan
 
 # `--operators published`: the paper's operators exactly, whatever the other parameters' defaults are.
@@ -28,6 +35,14 @@ def apply_preset(params: dict[str, Any]) -> dict[str, Any]:
     if params.get("operators") == "published":
         return {**params, **PUBLISHED}
     return params
+
+
+class EvolutionaryPlanner(Planner):
+    """What NSGA-II and MOEA/D share as planners: the operators preset applies to their run."""
+
+    @classmethod
+    def run_params(cls, given: dict[str, Any] | None = None) -> dict[str, Any]:
+        return apply_preset(cls.resolve_params(given))
 
 
 def objectives(ev, energy_cap: float | None) -> tuple[float, float]:

@@ -24,7 +24,7 @@ from platypus import Problem as PlatypusProblem
 
 from mocpp_app.planners import evolution as evo
 from mocpp_app.planners import operators as ops
-from mocpp_app.planners.base import Param, Planner, PlannerResult, ProgressCallback, Termination
+from mocpp_app.planners.base import Param, PlannerResult, ProgressCallback, Termination
 from mocpp_app.planners.nsga2 import COMMON_PARAMS
 
 
@@ -184,7 +184,7 @@ class BatchedMOEAD(MOEAD):
         self.generation += 1
 
 
-class MoeadPlanner(Planner):
+class MoeadPlanner(evo.EvolutionaryPlanner):
     """MOEA/D with Platypus: neighbourhood 10, delta 0.8, normalised Tchebycheff, real-evaluation stop."""
 
     name = "moead"
@@ -207,7 +207,7 @@ class MoeadPlanner(Planner):
         callback: ProgressCallback | None = None,
     ) -> PlannerResult:
         """Evolve until the evaluation budget or `termination` stops it; partial result on cancel."""
-        params = evo.apply_preset(self.resolve_params(params))
+        params = self.run_params(params)
         n = int(params["pop_size"])
         stop = evo.limited(termination, evaluations=int(params["evaluations"]))
         rng = random.Random(seed)

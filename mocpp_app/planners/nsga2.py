@@ -16,7 +16,7 @@ from deap import base, creator, tools
 from mocpp_app.errors import MocppError
 from mocpp_app.planners import evolution as evo
 from mocpp_app.planners import operators as ops
-from mocpp_app.planners.base import Param, Planner, PlannerResult, ProgressCallback, Termination
+from mocpp_app.planners.base import Param, PlannerResult, ProgressCallback, Termination
 
 # Module-level creator classes, so worker processes can unpickle individuals.
 if not hasattr(creator, "MocppFitness"):
@@ -92,7 +92,7 @@ def sel_tournament_dcd(rng: random.Random, individuals: list, k: int) -> list:
     return chosen
 
 
-class Nsga2Planner(Planner):
+class Nsga2Planner(evo.EvolutionaryPlanner):
     """NSGA-II with DEAP: pop 40, 400 generations, p_cx 0.1, p_mut 0.1, seeding p 0.35 (reference)."""
 
     name = "nsga2"
@@ -113,7 +113,7 @@ class Nsga2Planner(Planner):
         callback: ProgressCallback | None = None,
     ) -> PlannerResult:
         """Evolve until the generations param or `termination` stops it; partial result on cancel."""
-        params = evo.apply_preset(self.resolve_params(params))
+        params = self.run_params(params)
         n = int(params["pop_size"])
         if n % 4:
             raise MocppError(f"nsga2 needs pop_size a multiple of 4 (selTournamentDCD), got {n}")
