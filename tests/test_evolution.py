@@ -3,6 +3,8 @@ MOEA/D mating with real neighbours, and the runner's session file."""
 
 from __future__ import annotations
 
+import random
+
 import numpy as np
 import pytest
 
@@ -175,10 +177,31 @@ def test_runner_writes_valid_session_files_during_and_after_the_run(sphere_probl
     assert final["hypervolume"] == pytest.approx(hv[-1], abs=1e-5)
 
 
+def test_seed_all_starts_from_every_pool_plan_and_published_draws_are_the_reference_codes() -> None:
+    """seed_all cycles through the pool (no plan missed for lack of luck); without it the draws are
+    the reference code's, with replacement, from the same random stream as before."""
+    from mocpp_app.planners.evolution import initial_genomes
+    from mocpp_app.planners.operators import random_plan
+
+    pool = [[1000 + i, 2000 + i] for i in range(9)]  # IDs no random plan of 100 candidates has
+    genomes, seeded = initial_genomes(random.Random(7), 40, 100, pool, 0.5, seed_all=True)
+    assert seeded >= len(pool)
+    assert all(p in genomes for p in pool)
+    assert sum(g in pool for g in genomes) == seeded
+    rng, want = random.Random(7), []
+    for _ in range(40):
+        want.append(list(pool[rng.randrange(9)]) if rng.random() < 0.5 else random_plan(rng, 100))
+    got, _ = initial_genomes(random.Random(7), 40, 100, pool, 0.5)
+    assert got == want
+
+
 def test_operators_published_is_the_papers_operators_whatever_the_other_params_say(sphere_problem):
     base = {"generations": 4, "pop_size": 16}
     plain = Nsga2Planner().solve(
-        sphere_problem, {**base, "mutation": "reference", "refine": False}, 3, Termination()
+        sphere_problem,
+        {**base, "mutation": "reference", "seed_all": False, "refine": False},
+        3,
+        Termination(),
     )
     opted = {"mutation": "smooth", "seed_spirals": True, "refine": True, "operators": "published"}
     preset = Nsga2Planner().solve(sphere_problem, {**base, **opted}, 3, Termination())

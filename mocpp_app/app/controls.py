@@ -57,6 +57,7 @@ PARAM_WORDS: dict[str, tuple[str, str]] = {
     "p_crossover": ("crossover", "probability"),
     "seeded": ("start from sweep plans", ""),
     "p_seeded": ("share of sweep plans at start", "probability"),
+    "seed_all": ("every sweep plan in the start", ""),
     "seed_spirals": ("add spiral sweeps to the start", ""),
     "energy_cap": ("cap energy at the densest sweep", ""),
     "refine": ("refine the plans found (remove detours)", ""),

@@ -27,7 +27,7 @@ from mocpp_app.planners.operators import Mutation, random_plan
 
 # `--operators published`: the paper's operators exactly, whatever the other parameters' defaults are.
 OPERATOR_PRESETS = ("declared", "published")
-PUBLISHED = {"mutation": "reference", "seed_spirals": False, "refine": False}
+PUBLISHED = {"mutation": "reference", "seed_all": False, "seed_spirals": False, "refine": False}
 
 
 def apply_preset(params: dict[str, Any]) -> dict[str, Any]:
@@ -61,14 +61,24 @@ def plan_record(problem, genome: Sequence[int], ev) -> PlanRecord:
 
 
 def initial_genomes(
-    rng: random.Random, n: int, n_ids: int, pool: list[list[int]], p_seeded: float
+    rng: random.Random, n: int, n_ids: int, pool: list[list[int]], p_seeded: float, seed_all: bool = False
 ) -> tuple[list[list[int]], int]:
-    """n genomes: each, with probability p_seeded, a copy of a pool plan (drawn with replacement),
-    else random. Returns the genomes and how many were seeded."""
+    """n genomes: each, with probability p_seeded, a copy of a pool plan, else random. The pool plan
+    is drawn with replacement (the reference code), or with `seed_all` the next of a shuffled cycle
+    through the pool, so every pool plan is seeded once before any is repeated. Returns the genomes
+    and how many were seeded."""
     out, seeded = [], 0
+    cycle: list[int] = []
     for _ in range(n):
         if pool and rng.random() < p_seeded:
-            out.append(list(pool[rng.randrange(len(pool))]))
+            if not seed_all:
+                pick = rng.randrange(len(pool))
+            else:
+                if not cycle:
+                    cycle = list(range(len(pool)))
+                    rng.shuffle(cycle)
+                pick = cycle.pop()
+            out.append(list(pool[pick]))
             seeded += 1
         else:
             out.append(random_plan(rng, n_ids))
@@ -99,7 +109,9 @@ def evolution_start(problem, params: dict, rng: random.Random, n: int) -> Evolut
     cap = float(plan_energies(problem, circling[:1])[0]) if params["energy_cap"] and circling else None
     p_seed = float(params["p_seeded"]) if params["seeded"] else 0.0
     pool = circling + spiral_plans(problem) if params["seed_spirals"] and p_seed > 0 else circling
-    genomes, n_seeded = initial_genomes(rng, n, problem.grid.count, pool, p_seed)
+    genomes, n_seeded = initial_genomes(
+        rng, n, problem.grid.count, pool, p_seed, bool(params.get("seed_all", False))
+    )
     mutation = Mutation.of(problem, str(params["mutation"]))
     return EvolutionStart(problem.grid.count, reference_point(problem), cap, genomes, n_seeded, mutation)
 
