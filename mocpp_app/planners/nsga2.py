@@ -40,9 +40,9 @@ COMMON_PARAMS = (
     Param("p_seeded", 0.35, "probability an initial individual is a sweep plan", 0.0, 1.0),
     Param(
         "seed_all",
-        True,
-        "seeded individuals take every seed-pool plan once before any repeats (published: independent"
-        " draws, which miss a given plan in 15 % of runs: on the sphere, the one complete circling plan)",
+        False,
+        "seeded individuals take every seed-pool plan once before any repeats (else independent"
+        " draws, as published, which miss a given plan of 9 in 15 % of runs)",
     ),
     Param("seed_spirals", False, "add the spiral sweeps to the circling ones in the seed pool"),
     Param("energy_cap", True, "plans costing more than the densest circling plan get coverage 1.0"),
