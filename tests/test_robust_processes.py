@@ -386,7 +386,12 @@ def test_plan_stopped_by_any_signal_leaves_no_process(tmp_path):
         trees[name] = parent.children(recursive=True)
         assert any("resource_tracker" in " ".join(p.cmdline()) for p in trees[name])  # it must go too
         stdout_pipe = os.readlink(f"/proc/{proc.pid}/fd/1")
-        for w in workers_of(parent):  # a worker's stdout is its stderr, never the parent's stdout
+        # A worker's stdout is its stderr, never the parent's stdout, once it has started (its
+        # initializer redirects fd 1 before it starts its parent-watch thread: 2+ threads). A worker
+        # still in spawn's bootstrap holds the inherited fd (a fresh-clone CI run met one once).
+        started = [w for w in workers_of(parent) if w.num_threads() >= 2]
+        assert len(started) >= 2
+        for w in started:
             assert os.readlink(f"/proc/{w.pid}/fd/1") == os.readlink(f"/proc/{w.pid}/fd/2") != stdout_pipe
         if group:
             os.killpg(proc.pid, signum)
