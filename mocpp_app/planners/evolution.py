@@ -71,14 +71,10 @@ def initial_genomes(
     cycle: list[int] = []
     for _ in range(n):
         if pool and rng.random() < p_seeded:
-            if not seed_all:
-                pick = rng.randrange(len(pool))
-            else:
-                if not cycle:
-                    cycle = list(range(len(pool)))
-                    rng.shuffle(cycle)
-                pick = cycle.pop()
-            out.append(list(pool[pick]))
+            if seed_all and not cycle:
+                cycle = list(range(len(pool)))
+                rng.shuffle(cycle)
+            out.append(list(pool[cycle.pop() if seed_all else rng.randrange(len(pool))]))
             seeded += 1
         else:
             out.append(random_plan(rng, n_ids))
@@ -109,9 +105,7 @@ def evolution_start(problem, params: dict, rng: random.Random, n: int) -> Evolut
     cap = float(plan_energies(problem, circling[:1])[0]) if params["energy_cap"] and circling else None
     p_seed = float(params["p_seeded"]) if params["seeded"] else 0.0
     pool = circling + spiral_plans(problem) if params["seed_spirals"] and p_seed > 0 else circling
-    genomes, n_seeded = initial_genomes(
-        rng, n, problem.grid.count, pool, p_seed, bool(params.get("seed_all", False))
-    )
+    genomes, n_seeded = initial_genomes(rng, n, problem.grid.count, pool, p_seed, bool(params["seed_all"]))
     mutation = Mutation.of(problem, str(params["mutation"]))
     return EvolutionStart(problem.grid.count, reference_point(problem), cap, genomes, n_seeded, mutation)
 

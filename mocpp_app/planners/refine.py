@@ -13,9 +13,9 @@ area): a move that loses nothing by its saving alone, and a large saving that ri
 before a tiny lossless one (putting every lossless move first spent the budget on millimetre shifts:
 on 12 front plans of published-operator runs, 100 evaluations each, this ranking ended lower on 11,
 the totals 8 % lower on the sphere, 7 % on the SSIV, 2.5 % on the manifold). `batch` of them with
-stretches apart are scored per call by the
-real coverage engine at the problem's fidelity (`InspectionProblem.evaluate_many`: new edges render
-in one batch, known ones come from the memo), and every one that is cheaper, has no more collisions
+stretches apart are scored per call by the real coverage engine at the problem's fidelity
+(`InspectionProblem.evaluate_many`: new edges render in one batch, known ones come from the memo),
+and every one that is cheaper, has no more collisions
 (a new edge inside the safety buffer collides) and a coverage score no worse than the starting plan's
 is combined greedily into the step's move (each combination re-scored; its edges are all known). The
 search stops at a local optimum, on `max_seconds`, on `max_evaluations` or when `cancel` is set. No
