@@ -87,6 +87,19 @@ def test_usage_mistakes_are_one_line_too(capsys):
         assert code == 2 and len(err.splitlines()) == 1 and err.startswith("mocpp: error:"), (case, err)
 
 
+def test_every_command_prints_its_help(capsys):
+    """--help of each command renders (argparse %-formats help text: a declared "15 %" broke it)."""
+    from mocpp_app.cli import build_parser, main
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    bench = next(a for a in sub.choices["bench"]._actions if a.dest == "bench")
+    cases = [[name, "--help"] for name in sub.choices] + [["bench", b, "--help"] for b in bench.choices]
+    for case in cases:
+        code = main(case)
+        out = capsys.readouterr().out
+        assert code == 0 and out.startswith("usage: mocpp"), case
+
+
 def test_written_files_get_the_users_normal_permissions(tmp_path):
     """Atomic writes go through a 0600 temporary file; the result is 0666 & ~umask, as open() gives."""
     import os

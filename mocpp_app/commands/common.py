@@ -46,13 +46,18 @@ def add_structure_option(parser: argparse.ArgumentParser, required: bool = True)
     )
 
 
+def argparse_text(text: str) -> str:
+    """Declared help text as argparse help: argparse %-formats it, so a literal % is doubled."""
+    return text.replace("%", "%%")
+
+
 def add_settings_options(parser: argparse.ArgumentParser) -> None:
     """One option per ModelSettings field (--pad, --buffer, --volume-scaling, ...), from its metadata."""
     group = parser.add_argument_group("model settings")
     for f in dataclasses.fields(ModelSettings):
         flag = "--" + f.name.replace("_", "-")
         unit = f.metadata.get("unit")
-        help_ = f"{f.metadata['help']} (default {f.default}{' ' + unit if unit else ''})"
+        help_ = argparse_text(f"{f.metadata['help']} (default {f.default}{' ' + unit if unit else ''})")
         if f.type in ("bool", bool):
             group.add_argument(flag, dest=f"set_{f.name}", action=argparse.BooleanOptionalAction, help=help_)
         else:
@@ -177,7 +182,7 @@ def add_planner_params(parser: argparse.ArgumentParser, planners: dict[str, type
         flag = "--" + name.replace("_", "-")
         rng = f" [{p.low}, {p.high}]" if p.low is not None or p.high is not None else ""
         who = f" ({', '.join(users)})" if len(users) > 1 else ""
-        help_ = f"{p.help}{rng}; default {p.default}{who}"
+        help_ = argparse_text(f"{p.help}{rng}; default {p.default}{who}")
         if p.kind is bool:
             group.add_argument(flag, dest=f"param_{name}", action=argparse.BooleanOptionalAction, help=help_)
         elif p.choices is not None:
