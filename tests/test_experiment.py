@@ -8,6 +8,7 @@ runs the real circling and NSGA-II planners through the `mocpp` command line.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -285,6 +286,44 @@ def test_report_on_synthetic_runs(tmp_path: Path) -> None:
         assert f'id="{fid}"' in page
     with pytest.raises(MocppError, match="no finished runs of"):
         build_report(tmp_path, compare=["good", "nope"])
+
+
+def test_report_reads_later_phases_from_their_own_folders(tmp_path: Path, capsys) -> None:
+    """`mocpp report A B`: B's treatments are reported with A's (one table, one summary in A); a
+    folder of another reference point or structure, or one repeating a treatment, is refused."""
+    from mocpp_app.cli import main
+
+    rng = np.random.default_rng(1)
+    meta = {"format": "mocpp-experiment/1", "structure": {"name": "fake"}, "reference_point": [1.01, 100.0]}
+
+    def phase(folder: Path, shifts: dict[str, float], **changes) -> Path:
+        treatments = [{"name": n, "planner": "x", "params": {}} for n in shifts]
+        write_json_atomic(folder / "experiment.json", {**meta, **changes, "treatments": treatments})
+        for name, shift in shifts.items():
+            for i in range(5):
+                write_json_atomic(folder / "runs" / name / f"{i}.json", fake_run(name, i, shift, rng))
+        return folder
+
+    a = phase(tmp_path / "a", {"good": 0.0})
+    b = phase(tmp_path / "b", {"bad": 15.0})
+    assert main(["report", str(a), str(b), "--no-png", "--quiet"]) == 0
+    summary = json.loads((a / "summary.json").read_text())
+    assert list(summary["treatments"]) == ["good", "bad"] and summary["folders"] == [str(a), str(b)]
+    assert summary["treatments"]["bad"]["runs"][0] == os.path.join("..", "b", "runs", "bad", "0.json")
+    (pair,) = summary["pairwise"]
+    assert (pair["a"], pair["b"], pair["a12"]) == ("good", "bad", 1.0)
+    capsys.readouterr()
+    refused = {
+        "other-ref": phase(tmp_path / "c", {"bad": 15.0}, reference_point=[1.01, 90.0]),
+        "another structure": phase(tmp_path / "d", {"bad": 15.0}, structure={"name": "other"}),
+        "is also in": phase(tmp_path / "e", {"good": 5.0}),
+    }
+    for why, folder in refused.items():
+        assert main(["report", str(a), str(folder), "--no-png", "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(folder) in err, err
+        if why != "other-ref":
+            assert why in err, err
 
 
 # -- end to end through the command line ----------------------------------------------------------------

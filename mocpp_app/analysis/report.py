@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import html
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -120,8 +121,7 @@ def _run_data(path: Path, run: dict[str, Any], ref: np.ndarray) -> RunData:
     )
 
 
-def load(out: str | Path) -> tuple[dict[str, Any], np.ndarray, list[TreatmentData]]:
-    """Experiment metadata, the shared reference point and every treatment's runs."""
+def _load_one(out: str | Path) -> tuple[dict[str, Any], np.ndarray, list[TreatmentData]]:
     meta, by_name = load_runs(out)
     ref = meta.get("reference_point")
     if ref is None:  # runs made outside `mocpp experiment`: they must agree on one reference point
@@ -139,6 +139,41 @@ def load(out: str | Path) -> tuple[dict[str, Any], np.ndarray, list[TreatmentDat
         t = TreatmentData(name, info["planner"], info["params"])
         t.runs = [_run_data(p, r, ref) for p, r in runs]
         treatments.append(t)
+    return meta, ref, treatments
+
+
+def _same_experiment(first: Path, meta: dict[str, Any], ref: np.ndarray, other: Path, m: dict, r: np.ndarray):
+    """Refuse to report folders together that are not phases of one experiment: another mesh, other
+    model settings (on the keys both record) or another reference point would compare unlike runs."""
+    a, b = meta.get("structure") or {}, m.get("structure") or {}
+    if a.get("sha256") != b.get("sha256") or a.get("name") != b.get("name"):
+        raise MocppError(f"{other}: another structure than {first} ({b.get('name')} vs {a.get('name')})")
+    if r.shape != ref.shape or not np.allclose(r, ref, rtol=1e-9, atol=0.0):
+        raise MocppError(f"{other}: reference point {tuple(r)} differs from {first}'s {tuple(ref)}")
+    sa, sb = meta.get("settings") or {}, m.get("settings") or {}
+    for key in sorted(set(sa) & set(sb)):
+        if sa[key] != sb[key]:
+            raise MocppError(f"{other}: model setting {key} is {sb[key]!r}, in {first} {sa[key]!r}")
+
+
+def load(
+    out: str | Path, more: Sequence[str | Path] = ()
+) -> tuple[dict[str, Any], np.ndarray, list[TreatmentData]]:
+    """Experiment metadata, the shared reference point and every treatment's runs. `more` folders are
+    later phases of the same experiment (other treatments run into their own folder, e.g. after a
+    change of the planners' parameters): same structure, settings and reference point, each
+    treatment in one folder only; their runs are reported with out's."""
+    meta, ref, treatments = _load_one(out)
+    meta = {**meta, "treatments": list(meta.get("treatments", [])), "folders": [str(out)]}
+    for extra in more:
+        m, r, ts = _load_one(extra)
+        _same_experiment(Path(out), meta, ref, Path(extra), m, r)
+        clash = sorted({t.name for t in treatments} & {t.name for t in ts})
+        if clash:
+            raise MocppError(f"{extra}: treatment {clash[0]} is also in an earlier folder; report it once")
+        treatments += ts
+        meta["treatments"] += [t for t in m.get("treatments", []) if t.get("name") in {x.name for x in ts}]
+        meta["folders"].append(str(extra))
     return meta, ref, treatments
 
 
@@ -213,6 +248,7 @@ def summarize(
         "format": SUMMARY_FORMAT,
         "created": now_iso(),
         "experiment": str(out),
+        "folders": meta.get("folders", [str(out)]),
         "structure": structure,
         "settings": meta.get("settings"),
         "reference_point": [_r(v) for v in ref],
@@ -778,11 +814,13 @@ def build_report(
     compare: list[str] | None = None,
     pngs: bool = True,
     markdown_path: str | Path | None = None,
+    more: Sequence[str | Path] = (),
 ) -> dict[str, Any]:
     """Write DIR/summary.json and the HTML report (default DIR/report.html), and the tables as
-    Markdown when `markdown_path` is given; returns the summary."""
+    Markdown when `markdown_path` is given; returns the summary. `more`: later phases' folders,
+    reported with DIR's runs (`load`)."""
     out = Path(out)
-    meta, ref, treatments = load(out)
+    meta, ref, treatments = load(out, more)
     pair = choose_compare([t.name for t in treatments], compare)
     summary = summarize(out, meta, ref, treatments, pair)
     figs = figures(ref, treatments, pair, (meta.get("structure") or {}).get("name"))

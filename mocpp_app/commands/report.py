@@ -15,10 +15,14 @@ def register(sub) -> None:
         help="summarise an experiment folder: report.html and summary.json",
         description=(
             "Reads DIR/experiment.json and DIR/runs/<treatment>/<i>.json; writes DIR/summary.json and "
-            "an HTML report with plotly figures (self-contained, plotly.js embedded once)."
+            "an HTML report with plotly figures (self-contained, plotly.js embedded once). Further "
+            "folders (MORE) are later phases of the same experiment, e.g. treatments run after a "
+            "parameter change: same structure, settings and reference point, each treatment in one "
+            "folder; their runs are reported with DIR's, and the outputs still go to DIR."
         ),
     )
     p.add_argument("dir", metavar="DIR", help="a folder made by `mocpp experiment`")
+    p.add_argument("more", metavar="MORE", nargs="*", help="folders of later phases, reported with DIR")
     p.add_argument("--out", metavar="HTML", help="report file (default DIR/report.html)")
     p.add_argument(
         "--compare",
@@ -36,13 +40,16 @@ def run(args) -> int:
     from mocpp_app.analysis.report import build_report
 
     folder = Path(args.dir)
-    if not folder.is_dir():
-        raise MocppError(f"{show_path(folder)}: no such experiment folder")
+    for f in (folder, *map(Path, args.more)):
+        if not f.is_dir():
+            raise MocppError(f"{show_path(f)}: no such experiment folder")
     check_output_path(folder / "summary.json", "DIR")  # summary.json is written there, report too
     if args.markdown:
         check_output_path(Path(args.markdown), "--markdown")
     compare = split_list(args.compare) if args.compare else None
-    summary = build_report(args.dir, args.out, compare, pngs=not args.no_png, markdown_path=args.markdown)
+    summary = build_report(
+        args.dir, args.out, compare, pngs=not args.no_png, markdown_path=args.markdown, more=args.more
+    )
     if not summary["treatments"]:
         raise MocppError(f"{show_path(folder)}: holds no finished runs to report on")
     width = max(len(n) for n in summary["treatments"])
