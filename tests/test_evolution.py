@@ -178,21 +178,31 @@ def test_runner_writes_valid_session_files_during_and_after_the_run(sphere_probl
 
 
 def test_seed_all_starts_from_every_pool_plan_and_published_draws_are_the_reference_codes() -> None:
-    """seed_all cycles through the pool (no plan missed for lack of luck); without it the draws are
-    the reference code's, with replacement, from the same random stream as before."""
+    """Without seed_all the draws are the reference code's, with replacement, from the same random
+    stream; seed_all keeps them and only swaps copies of repeated plans for the plans they missed."""
     from mocpp_app.planners.evolution import initial_genomes
     from mocpp_app.planners.operators import random_plan
 
     pool = [[1000 + i, 2000 + i] for i in range(9)]  # IDs no random plan of 100 candidates has
-    genomes, seeded = initial_genomes(random.Random(7), 40, 100, pool, 0.5, seed_all=True)
-    assert seeded >= len(pool)
-    assert all(p in genomes for p in pool)
-    assert sum(g in pool for g in genomes) == seeded
-    rng, want = random.Random(7), []
+    rng, want = random.Random(0), []
     for _ in range(40):
-        want.append(list(pool[rng.randrange(9)]) if rng.random() < 0.5 else random_plan(rng, 100))
-    got, _ = initial_genomes(random.Random(7), 40, 100, pool, 0.5)
-    assert got == want
+        want.append(list(pool[rng.randrange(9)]) if rng.random() < 0.35 else random_plan(rng, 100))
+    got, seeded = initial_genomes(random.Random(0), 40, 100, pool, 0.35)
+    assert got == want and seeded == sum(g in pool for g in want)
+    missed = [p for p in pool if p not in want]
+    assert missed and seeded >= len(pool)  # the case seed_all is for (3 of 9 missed in 13 draws)
+    filled, seeded_all = initial_genomes(random.Random(0), 40, 100, pool, 0.35, seed_all=True)
+    assert seeded_all == seeded and all(p in filled for p in pool)
+    changed = [i for i, (a, b) in enumerate(zip(filled, want)) if a != b]
+    assert len(changed) == len(missed)  # one slot per missed plan, each a repeated plan's copy
+    assert all(want[i] in pool and want.count(want[i]) > 1 for i in changed)
+    for seed in range(50):  # draws that hold every plan already are left as they are
+        plain, _ = initial_genomes(random.Random(seed), 40, 100, pool[:3], 0.5)
+        if all(p in plain for p in pool[:3]):
+            assert initial_genomes(random.Random(seed), 40, 100, pool[:3], 0.5, seed_all=True)[0] == plain
+    few, _ = initial_genomes(random.Random(1), 40, 100, pool, 0.1, seed_all=True)  # fewer copies than plans
+    copies = [g for g in few if g in pool]
+    assert len({tuple(g) for g in copies}) == len(copies)  # every copy a different plan
 
 
 def test_operators_published_is_the_papers_operators_whatever_the_other_params_say(sphere_problem):

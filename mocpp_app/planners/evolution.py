@@ -63,22 +63,29 @@ def plan_record(problem, genome: Sequence[int], ev) -> PlanRecord:
 def initial_genomes(
     rng: random.Random, n: int, n_ids: int, pool: list[list[int]], p_seeded: float, seed_all: bool = False
 ) -> tuple[list[list[int]], int]:
-    """n genomes: each, with probability p_seeded, a copy of a pool plan, else random. The pool plan
-    is drawn with replacement (the reference code), or with `seed_all` the next of a shuffled cycle
-    through the pool, so every pool plan is seeded once before any is repeated. Returns the genomes
-    and how many were seeded."""
-    out, seeded = [], 0
-    cycle: list[int] = []
+    """n genomes: each, with probability p_seeded, a copy of a pool plan drawn with replacement (the
+    reference code), else random. Returns the genomes and how many were seeded.
+
+    With `seed_all`, the seeded copies then include every pool plan (as many as there are copies,
+    the pool's order first): a plan the draws missed replaces a copy of the most repeated one. The
+    draws and the random stream are the reference code's, so a run whose draws held every plan is
+    unchanged; independent draws of 14 copies from the 9 sphere sweeps miss some plan in most runs,
+    and a missed complete sweep can leave the run's most complete plan far dearer (sphere seed 7)."""
+    out, slots = [], []
     for _ in range(n):
         if pool and rng.random() < p_seeded:
-            if seed_all and not cycle:
-                cycle = list(range(len(pool)))
-                rng.shuffle(cycle)
-            out.append(list(pool[cycle.pop() if seed_all else rng.randrange(len(pool))]))
-            seeded += 1
+            slots.append((len(out), rng.randrange(len(pool))))
+            out.append(list(pool[slots[-1][1]]))
         else:
             out.append(random_plan(rng, n_ids))
-    return out, seeded
+    if seed_all:
+        held = [k for _, k in slots]
+        for k in [k for k in range(len(pool)) if k not in held][: max(0, len(slots) - len(set(held)))]:
+            most = max(set(held), key=lambda j: (held.count(j), -j))
+            at = max(i for i, j in enumerate(held) if j == most)  # its last copy
+            held[at] = k
+            out[slots[at][0]] = list(pool[k])
+    return out, len(slots)
 
 
 @dataclass(frozen=True)

@@ -41,8 +41,8 @@ COMMON_PARAMS = (
     Param(
         "seed_all",
         False,
-        "seeded individuals take every seed-pool plan once before any repeats (else independent"
-        " draws, as published, which miss a given plan of 9 in 15 % of runs)",
+        "the seeded individuals include every seed-pool plan: one the independent draws (as published)"
+        " missed replaces a copy of the most repeated one",
     ),
     Param("seed_spirals", False, "add the spiral sweeps to the circling ones in the seed pool"),
     Param("energy_cap", True, "plans costing more than the densest circling plan get coverage 1.0"),
