@@ -40,7 +40,7 @@ COMMON_PARAMS = (
     Param("p_seeded", 0.35, "probability an initial individual is a sweep plan", 0.0, 1.0),
     Param(
         "seed_all",
-        False,
+        True,
         "the seeded individuals include every seed-pool plan: one the independent draws (as published)"
         " missed replaces a copy of the most repeated one",
     ),
