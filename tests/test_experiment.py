@@ -324,6 +324,22 @@ def test_report_reads_later_phases_from_their_own_folders(tmp_path: Path, capsys
         assert len(err.splitlines()) == 1 and str(folder) in err, err
         if why != "other-ref":
             assert why in err, err
+    # The same treatment on a denser grid: refused without one reference point, named by the setting
+    # it changes with one, every run's hypervolume taken at that point.
+    dense = phase(tmp_path / "f", {"good": 15.0}, settings={"volume_scaling": 2000.0, "pad": 4.0})
+    meta_a = json.loads((a / "experiment.json").read_text())
+    write_json_atomic(a / "experiment.json", {**meta_a, "settings": {"volume_scaling": 1000.0, "pad": 4.0}})
+    assert main(["report", str(a), str(dense), "--no-png", "--quiet"]) == 2
+    assert "--reference-point" in capsys.readouterr().err
+    args = ["report", str(a), str(dense), "--reference-point", "1.01,150", "--no-png", "--quiet"]
+    assert main(args) == 0
+    summary = json.loads((a / "summary.json").read_text())
+    assert list(summary["treatments"]) == ["good", "good{volume_scaling=2000}"]
+    assert summary["reference_point"] == [1.01, 150.0]
+    good, denser = summary["treatments"]["good"], summary["treatments"]["good{volume_scaling=2000}"]
+    assert good["hv_median"] - denser["hv_median"] == pytest.approx(15, abs=3)  # the same shift at 150
+    assert main(["report", str(a), "--reference-point", "1.01,nan", "--quiet"]) == 2
+    assert "--reference-point" in capsys.readouterr().err
 
 
 # -- end to end through the command line ----------------------------------------------------------------

@@ -121,9 +121,11 @@ def _run_data(path: Path, run: dict[str, Any], ref: np.ndarray) -> RunData:
     )
 
 
-def _load_one(out: str | Path) -> tuple[dict[str, Any], np.ndarray, list[TreatmentData]]:
+def _load_one(
+    out: str | Path, reference: Sequence[float] | None = None
+) -> tuple[dict[str, Any], np.ndarray, list[TreatmentData]]:
     meta, by_name = load_runs(out)
-    ref = meta.get("reference_point")
+    ref = reference if reference is not None else meta.get("reference_point")
     if ref is None:  # runs made outside `mocpp experiment`: they must agree on one reference point
         refs = {tuple(r.get("reference_point") or ()) for runs in by_name.values() for _, r in runs}
         refs.discard(())
@@ -142,37 +144,62 @@ def _load_one(out: str | Path) -> tuple[dict[str, Any], np.ndarray, list[Treatme
     return meta, ref, treatments
 
 
-def _same_experiment(first: Path, meta: dict[str, Any], ref: np.ndarray, other: Path, m: dict, r: np.ndarray):
-    """Refuse to report folders together that are not phases of one experiment: another mesh, other
-    model settings (on the keys both record) or another reference point would compare unlike runs."""
-    a, b = meta.get("structure") or {}, m.get("structure") or {}
-    if a.get("sha256") != b.get("sha256") or a.get("name") != b.get("name"):
-        raise MocppError(f"{other}: another structure than {first} ({b.get('name')} vs {a.get('name')})")
-    if r.shape != ref.shape or not np.allclose(r, ref, rtol=1e-9, atol=0.0):
-        raise MocppError(f"{other}: reference point {tuple(r)} differs from {first}'s {tuple(ref)}")
-    sa, sb = meta.get("settings") or {}, m.get("settings") or {}
-    for key in sorted(set(sa) & set(sb)):
-        if sa[key] != sb[key]:
-            raise MocppError(f"{other}: model setting {key} is {sb[key]!r}, in {first} {sa[key]!r}")
+def settings_changes(first: dict[str, Any], other: dict[str, Any]) -> dict[str, Any]:
+    """The model settings `other` records with another value than `first` (keys both record)."""
+    return {k: other[k] for k in sorted(set(first) & set(other)) if first[k] != other[k]}
+
+
+def _label(changes: dict[str, Any]) -> str:
+    """A treatment name's suffix for runs made with other model settings: {volume_scaling=2000}."""
+    parts = (f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in changes.items())
+    return "{" + ",".join(parts) + "}"
 
 
 def load(
-    out: str | Path, more: Sequence[str | Path] = ()
+    out: str | Path, more: Sequence[str | Path] = (), reference: Sequence[float] | None = None
 ) -> tuple[dict[str, Any], np.ndarray, list[TreatmentData]]:
     """Experiment metadata, the shared reference point and every treatment's runs. `more` folders are
-    later phases of the same experiment (other treatments run into their own folder, e.g. after a
-    change of the planners' parameters): same structure, settings and reference point, each
-    treatment in one folder only; their runs are reported with out's."""
-    meta, ref, treatments = _load_one(out)
+    reported with out's: later phases of the same experiment (other treatments run into their own
+    folder, e.g. after a change of the planners' parameters), each treatment in one folder only, or,
+    with one `reference` point (coverage score, energy) for every run, the same treatments under
+    other model settings (e.g. a denser grid), named with the settings they changed:
+    nsga2-seeded{volume_scaling=2000}. A folder on another structure is refused, and so are other
+    settings or another reference point without `reference` (their hypervolumes would not compare)."""
+    meta, ref, treatments = _load_one(out, reference)
     meta = {**meta, "treatments": list(meta.get("treatments", [])), "folders": [str(out)]}
+    if reference is not None:
+        meta["reference_point"] = [float(v) for v in ref]
+    first = meta.get("structure") or {}
     for extra in more:
-        m, r, ts = _load_one(extra)
-        _same_experiment(Path(out), meta, ref, Path(extra), m, r)
+        m, r, ts = _load_one(extra, reference)
+        other = m.get("structure") or {}
+        if first.get("sha256") != other.get("sha256") or first.get("name") != other.get("name"):
+            names = f"{other.get('name')} vs {first.get('name')}"
+            raise MocppError(f"{extra}: another structure than {out} ({names})")
+        changes = settings_changes(meta.get("settings") or {}, m.get("settings") or {})
+        if reference is None and changes:
+            key = next(iter(changes))
+            raise MocppError(
+                f"{extra}: model setting {key} is {changes[key]!r}, in {out} {meta['settings'][key]!r};"
+                " give --reference-point to compare other settings at one reference point"
+            )
+        if reference is None and (r.shape != ref.shape or not np.allclose(r, ref, rtol=1e-9, atol=0.0)):
+            raise MocppError(
+                f"{extra}: reference point {tuple(r)} differs from {out}'s {tuple(ref)};"
+                " give --reference-point to report both at one"
+            )
+        declared = {t.get("name"): t for t in m.get("treatments", [])}
+        entries = [dict(declared.get(t.name, {"planner": t.planner, "params": t.params})) for t in ts]
+        if changes:
+            for t in ts:
+                t.name += _label(changes)
         clash = sorted({t.name for t in treatments} & {t.name for t in ts})
         if clash:
             raise MocppError(f"{extra}: treatment {clash[0]} is also in an earlier folder; report it once")
         treatments += ts
-        meta["treatments"] += [t for t in m.get("treatments", []) if t.get("name") in {x.name for x in ts}]
+        meta["treatments"] += [
+            {**e, "name": t.name, **({"settings": changes} if changes else {})} for e, t in zip(entries, ts)
+        ]
         meta["folders"].append(str(extra))
     return meta, ref, treatments
 
@@ -815,12 +842,13 @@ def build_report(
     pngs: bool = True,
     markdown_path: str | Path | None = None,
     more: Sequence[str | Path] = (),
+    reference: Sequence[float] | None = None,
 ) -> dict[str, Any]:
     """Write DIR/summary.json and the HTML report (default DIR/report.html), and the tables as
     Markdown when `markdown_path` is given; returns the summary. `more`: later phases' folders,
-    reported with DIR's runs (`load`)."""
+    reported with DIR's runs, at `reference` when given (`load`)."""
     out = Path(out)
-    meta, ref, treatments = load(out, more)
+    meta, ref, treatments = load(out, more, reference)
     pair = choose_compare([t.name for t in treatments], compare)
     summary = summarize(out, meta, ref, treatments, pair)
     figs = figures(ref, treatments, pair, (meta.get("structure") or {}).get("name"))

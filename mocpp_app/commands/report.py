@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from mocpp_app.commands.common import check_output_path, note
@@ -29,10 +30,29 @@ def register(sub) -> None:
         metavar="A,B",
         help="the two treatments whose EAFs are differenced (default nsga2-seeded,nsga2 when present)",
     )
+    p.add_argument(
+        "--reference-point",
+        metavar="C,E",
+        help="one hypervolume reference point (coverage score, energy) for every run, instead of the"
+        " experiment's; lets MORE hold the same treatments under other model settings (a denser grid):"
+        " they are named with the settings they change, e.g. nsga2-seeded{volume_scaling=2000}",
+    )
     p.add_argument("--markdown", metavar="MD", help="also write the report's tables as Markdown to MD")
     p.add_argument("--no-png", action="store_true", help="skip PNG export even when kaleido is installed")
     p.add_argument("--quiet", action="store_true", help="no progress or notes on stderr")
     p.set_defaults(func=run, out_lock=False)
+
+
+def reference_point_arg(text: str) -> tuple[float, float]:
+    """--reference-point C,E: two finite numbers above 0 (a coverage score and an energy)."""
+    try:
+        c, e = (float(p) for p in text.split(","))
+    except ValueError:
+        what = "two numbers C,E (coverage score, energy)"
+        raise MocppError(f"--reference-point must be {what}, got {text!r}") from None
+    if not (math.isfinite(c) and math.isfinite(e)) or c <= 0 or e <= 0:
+        raise MocppError(f"--reference-point must be two finite numbers above 0, got {text!r}")
+    return c, e
 
 
 def run(args) -> int:
@@ -47,8 +67,15 @@ def run(args) -> int:
     if args.markdown:
         check_output_path(Path(args.markdown), "--markdown")
     compare = split_list(args.compare) if args.compare else None
+    reference = reference_point_arg(args.reference_point) if args.reference_point else None
     summary = build_report(
-        args.dir, args.out, compare, pngs=not args.no_png, markdown_path=args.markdown, more=args.more
+        args.dir,
+        args.out,
+        compare,
+        pngs=not args.no_png,
+        markdown_path=args.markdown,
+        more=args.more,
+        reference=reference,
     )
     if not summary["treatments"]:
         raise MocppError(f"{show_path(folder)}: holds no finished runs to report on")
