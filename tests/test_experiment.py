@@ -269,6 +269,7 @@ def test_report_on_synthetic_runs(tmp_path: Path) -> None:
         write_json_atomic(tmp_path / "runs/good" / f"{i}.json", fake_run("good", i, 0.0, rng))
         write_json_atomic(tmp_path / "runs/bad" / f"{i}.json", fake_run("bad", i, 15.0, rng))
     summary = build_report(tmp_path, compare=["good", "bad"])
+    good_files = sorted((tmp_path / "runs/good").glob("*.json"))
     disk = json.loads((tmp_path / "summary.json").read_text())
     assert disk["treatments"] == json.loads(json.dumps(summary["treatments"]))
     good, bad = summary["treatments"]["good"], summary["treatments"]["bad"]
@@ -276,6 +277,9 @@ def test_report_on_synthetic_runs(tmp_path: Path) -> None:
         assert t["n_runs"] == 6 and t["evaluations_median"] == 40 and t["runtime_median"] == 3.5
         assert t["hv_ci"][0] <= t["hv_median"] <= t["hv_ci"][1]
         assert t["hv_median"] == pytest.approx(np.median(t["hv"]))
+    lowest = [min(p["coverage_score"] for p in json.loads(f.read_text())["plans"]) for f in good_files]
+    assert good["best_coverage_score_min"] == pytest.approx(min(lowest), abs=1e-6)
+    assert good["best_coverage_score_median"] == pytest.approx(float(np.median(lowest)), abs=1e-6)
     # energy shifted by 15 over coverage 0..1: about 15 less hypervolume
     assert good["hv_median"] - bad["hv_median"] == pytest.approx(15, abs=3)
     (pair,) = summary["pairwise"]

@@ -249,6 +249,7 @@ def summarize(
         ci = median_ci(t.hv)
         # A run without a near-complete plan ranks below every run with one.
         nc = np.where(np.isnan(t.near_complete), np.inf, t.near_complete)
+        best = np.array([r.objectives[:, 0].min() for r in t.runs if len(r.objectives)], dtype=float)
         per[t.name] = {
             "planner": t.planner,
             "params": t.params,
@@ -264,6 +265,10 @@ def summarize(
             "evaluations_median": _r(float(np.median([r.evaluations for r in t.runs])), 1),
             "runtime_median": _r(float(np.median([r.runtime_s for r in t.runs])), 3),
             "front_size_median": _r(float(np.median([int(r.nondominated.sum()) for r in t.runs])), 1),
+            # Where the front's complete end stops: each run's lowest coverage score (the grid and the
+            # hidden parts of a structure bound it; near-complete energies exist only where it is low).
+            "best_coverage_score_median": _r(float(np.median(best))) if len(best) else None,
+            "best_coverage_score_min": _r(float(np.min(best))) if len(best) else None,
             "runs": [os.path.relpath(r.path, out) for r in t.runs],
         }
     pairs = _rounded(pairwise_tests({t.name: t.hv for t in treatments}))
@@ -664,6 +669,7 @@ def render_html(summary: dict[str, Any], figs: list[tuple[str, str, Any]]) -> st
                 t["evaluations_median"],
                 t["runtime_median"],
                 t["front_size_median"],
+                f"{_or_na(t['best_coverage_score_min'])}, {_or_na(t['best_coverage_score_median'])}",
             ]
         )
     parts.append(
@@ -679,6 +685,7 @@ def render_html(summary: dict[str, Any], figs: list[tuple[str, str, Any]]) -> st
                 "evaluations (median)",
                 "runtime s (median)",
                 "front size (median)",
+                "lowest coverage score (min, median)",
             ],
             rows,
         )
@@ -771,12 +778,14 @@ def render_markdown(summary: dict[str, Any]) -> str:
                 f"{'none' if nc is None else _g(nc)} ({'-' if nc_min is None else _g(nc_min)}; "
                 f"{t['near_complete_runs']}/{t['n_runs']})",
                 _g(t["front_size_median"], "g"),
+                f"{_g(t.get('best_coverage_score_min'))}, {_g(t.get('best_coverage_score_median'))}",
                 _g(t["runtime_median"], ".1f"),
             ]
         )
     header = ["treatment", "runs", "HV median [95 % CI]"]
     header += [f"HV median at the paper's ({PUBLISHED_REF[0]}, {PUBLISHED_REF[1]:g})"]
-    header += ["near-complete energy median (min; runs with one)", "front size", "runtime s"]
+    header += ["near-complete energy median (min; runs with one)", "front size"]
+    header += ["lowest coverage score (min, median)", "runtime s"]
     lines += _md_table(header, rows)
     if pub:
         lines += [
