@@ -328,6 +328,8 @@ def test_report_reads_later_phases_from_their_own_folders(tmp_path: Path, capsys
         assert len(err.splitlines()) == 1 and str(folder) in err, err
         if why != "other-ref":
             assert why in err, err
+        else:
+            assert "(1.01, 90.0)" in err and "np.float64" not in err, err
     # The same treatment on a denser grid: refused without one reference point, named by the setting
     # it changes with one, every run's hypervolume taken at that point.
     dense = phase(tmp_path / "f", {"good": 15.0}, settings={"volume_scaling": 2000.0, "pad": 4.0})

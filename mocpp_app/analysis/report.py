@@ -185,7 +185,7 @@ def load(
             )
         if reference is None and (r.shape != ref.shape or not np.allclose(r, ref, rtol=1e-9, atol=0.0)):
             raise MocppError(
-                f"{extra}: reference point {tuple(r)} differs from {out}'s {tuple(ref)};"
+                f"{extra}: reference point {tuple(r.tolist())} differs from {out}'s {tuple(ref.tolist())};"
                 " give --reference-point to report both at one"
             )
         declared = {t.get("name"): t for t in m.get("treatments", [])}

@@ -18,8 +18,9 @@ def register(sub) -> None:
             "Reads DIR/experiment.json and DIR/runs/<treatment>/<i>.json; writes DIR/summary.json and "
             "an HTML report with plotly figures (self-contained, plotly.js embedded once). Further "
             "folders (MORE) are later phases of the same experiment, e.g. treatments run after a "
-            "parameter change: same structure, settings and reference point, each treatment in one "
-            "folder; their runs are reported with DIR's, and the outputs still go to DIR."
+            "parameter change: same structure, settings and reference point (other settings with "
+            "--reference-point), each treatment in one folder; their runs are reported with DIR's, and "
+            "the outputs still go to DIR."
         ),
     )
     p.add_argument("dir", metavar="DIR", help="a folder made by `mocpp experiment`")
