@@ -6,9 +6,11 @@ import numpy as np
 
 
 def edge_vectors(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(edge vectors, edge lengths) of a path (m, 3) or a batch of paths (..., m, 3)."""
+    """(edge vectors, edge lengths) of a path (m, 3) or a batch of paths (..., m, 3). The lengths are
+    np.linalg.norm's to the last bit: the published experiment runs were made with it, and a 1-ulp
+    change flips dominance ties between plans of equal energy (tests/test_problem.py)."""
     d = np.diff(np.asarray(points, dtype=np.float64), axis=-2)
-    return d, np.sqrt(np.einsum("...i,...i->...", d, d))
+    return d, np.linalg.norm(d, axis=-1)
 
 
 def edge_lengths(points: np.ndarray) -> np.ndarray:

@@ -135,3 +135,21 @@ def test_an_edge_inside_the_structure_collides(sphere_problem):
     assert ev.collisions == 1 and ev.covered.sum() == 0
     outside = sphere_problem.evaluate(np.array([[14.0, -4.0, 10.0], [14.0, 4.0, 10.0]]))
     assert outside.collisions == 0 and outside.covered.sum() > 0
+
+
+def test_energy_rounds_as_the_recorded_experiments_did():
+    """The published experiment runs (docs/experiments) were made with lengths from np.linalg.norm
+    and the turn terms below; a last-bit change (e.g. lengths from an einsum) flips dominance ties
+    between equal-energy plans and the runs no longer reproduce (manifold seed 9: 2842 -> 2779
+    evaluations). So the energy must equal this formula exactly, not just closely."""
+    from mocpp_app.energy import path_energies
+
+    rng = np.random.default_rng(5)
+    pts = rng.normal(scale=7.0, size=(400, 9, 3))
+    d = np.diff(pts, axis=-2)
+    n = np.linalg.norm(d, axis=-1)
+    cos = np.einsum("...ij,...ij->...i", d[:, :-1], d[:, 1:]) / (n[:, :-1] * n[:, 1:])
+    expected = 0.1 * n.sum(axis=-1) + 1.0 * (1.0 - cos.clip(-1.0, 1.0)).sum(axis=-1)
+    got = path_energies(pts, 0.1, 1.0)
+    assert np.array_equal(got, expected)
+    assert all(path_energy(p, 0.1, 1.0) == e for p, e in zip(pts[:20], expected[:20]))
