@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from mocpp_app import provenance
 from mocpp_app.errors import MocppError
 
 RUN_FORMAT = "mocpp-run/1"
@@ -552,6 +553,7 @@ def run_to_dict(
     return {
         "format": RUN_FORMAT,
         "created": created or now_iso(),
+        "software": provenance.software(),  # the code that made it (a report lists the commits)
         "structure": problem.structure.describe(),
         "settings": problem.settings.to_dict(),
         "planner": {"name": result.planner, "params": _jsonable(result.params), "seed": result.seed},

@@ -310,9 +310,16 @@ def test_report_reads_later_phases_from_their_own_folders(tmp_path: Path, capsys
 
     a = phase(tmp_path / "a", {"good": 0.0})
     b = phase(tmp_path / "b", {"bad": 15.0})
+    for i in range(3):  # phase b's runs name the code that made them (a's, as older files, do not)
+        run = b / "runs" / "bad" / f"{i}.json"
+        doc = json.loads(run.read_text())
+        commit = "ad0f919" if i else "1234567"
+        write_json_atomic(run, {**doc, "software": {"mocpp": "0.1.0", "commit": commit}})
     assert main(["report", str(a), str(b), "--no-png", "--quiet"]) == 0
     summary = json.loads((a / "summary.json").read_text())
     assert list(summary["treatments"]) == ["good", "bad"] and summary["folders"] == [str(a), str(b)]
+    assert summary["treatments"]["good"]["commits"] == {"unknown": 5}
+    assert summary["treatments"]["bad"]["commits"] == {"1234567": 1, "ad0f919": 2, "unknown": 2}
     assert summary["treatments"]["bad"]["runs"][0] == os.path.join("..", "b", "runs", "bad", "0.json")
     (pair,) = summary["pairwise"]
     assert (pair["a"], pair["b"], pair["a12"]) == ("good", "bad", 1.0)

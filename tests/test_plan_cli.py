@@ -8,9 +8,11 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
+import mocpp_app
 from mocpp_app.cli import build_parser, main
 from mocpp_app.geometry.structure import load_structure
 from mocpp_app.planners import load_planners
@@ -18,6 +20,7 @@ from mocpp_app.problem import InspectionProblem
 from mocpp_app.runs import PLAN_FORMAT, RUN_FORMAT
 from mocpp_app.settings import ModelSettings
 
+ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--resolution", "64", "--engine", "raster", "--workers", "1", "--quiet"]
 
 
@@ -35,6 +38,11 @@ def test_plan_writes_a_run_file_whose_scores_equal_evaluate(tmp_path, capsys):
     assert run["evaluations"] == run["history"][-1]["evaluations"] > 0
     assert run["reference_point"][0] == pytest.approx(1.01) and run["hypervolume"] > 0
     assert any(p["nondominated"] for p in run["plans"])
+    # the code that made it: the version, and in a git checkout the commit HEAD names
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    assert run["software"]["mocpp"] == mocpp_app.__version__
+    if head.returncode == 0:
+        assert run["software"]["commit"].split("+")[0] == head.stdout.strip()
     problem = InspectionProblem(load_structure("sphere"), ModelSettings(resolution=64), engine="raster")
     try:
         refined = {r["plan"] for r in run["extra"].get("refined", [])}

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import html
 import os
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,6 +69,7 @@ class RunData:
     evaluations: int
     runtime_s: float
     curve: np.ndarray  # (k, 2) evaluations, hypervolume (with the experiment's reference point)
+    commit: str  # the run file's software.commit ("unknown": a file from before it was recorded)
 
 
 @dataclass
@@ -118,6 +120,7 @@ def _run_data(path: Path, run: dict[str, Any], ref: np.ndarray) -> RunData:
         evaluations=evals,
         runtime_s=float(run.get("runtime_s") or 0.0),
         curve=np.asarray(curve, dtype=float).reshape(-1, 2),
+        commit=str((run.get("software") or {}).get("commit") or "unknown"),
     )
 
 
@@ -270,6 +273,9 @@ def summarize(
             "best_coverage_score_median": _r(float(np.median(best))) if len(best) else None,
             "best_coverage_score_min": _r(float(np.min(best))) if len(best) else None,
             "runs": [os.path.relpath(r.path, out) for r in t.runs],
+            # Which code made the runs, and how many each: a claim that a row is reproduced by some
+            # commit can be checked against it.
+            "commits": dict(sorted(Counter(r.commit for r in t.runs).items())),
         }
     pairs = _rounded(pairwise_tests({t.name: t.hv for t in treatments}))
     # Energies are compared only between treatments where every run has a near-complete plan.

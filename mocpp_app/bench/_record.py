@@ -15,14 +15,14 @@ import io
 import os
 import platform
 import re
-import subprocess
 import sys
 from datetime import UTC, datetime
 from pathlib import Path
 
+from mocpp_app import provenance
 from mocpp_app.runs import write_text_atomic
 
-PROJECT = Path(__file__).resolve().parents[2]
+PROJECT = provenance.PROJECT
 BENCHMARKS_MD = PROJECT / "docs" / "benchmarks.md"
 HEADER = """# Measured benchmarks
 
@@ -53,23 +53,9 @@ def command_title(parser: argparse.ArgumentParser, args: argparse.Namespace, nam
     return " ".join(parts)
 
 
-def _git(*cmd: str) -> str:
-    try:
-        out = subprocess.run(["git", *cmd], cwd=PROJECT, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return ""
-    return out.stdout.strip() if out.returncode == 0 else ""
-
-
 def commit_stamp() -> str:
     """Short commit hash, with '+changes' when tracked files other than the record differ from it."""
-    head = _git("rev-parse", "--short", "HEAD") or "unknown"
-    dirty = [
-        line
-        for line in _git("status", "--porcelain", "--untracked-files=no").splitlines()
-        if not line.endswith("docs/benchmarks.md")
-    ]
-    return head + ("+changes" if dirty else "")
+    return provenance.commit_stamp(ignore=("docs/benchmarks.md",)) or "unknown"
 
 
 def machine_line() -> str:
