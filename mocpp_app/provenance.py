@@ -24,12 +24,13 @@ def git_output(*cmd: str) -> str:
 
 def commit_stamp(ignore: tuple[str, ...] = ()) -> str | None:
     """Short commit hash, with '+changes' when tracked files (other than those ending in `ignore`)
-    differ from it; None outside a git checkout (an installed wheel)."""
-    head = git_output("rev-parse", "--short", "HEAD")
+    differ from it; None unless the package sits in a checkout's root (an installed wheel may sit in
+    a virtualenv inside some other repository, whose commit says nothing about it)."""
+    head = git_output("rev-parse", "--short", "HEAD") if (PROJECT / ".git").exists() else ""
     if not head:
         return None
     status = git_output("status", "--porcelain", "--untracked-files=no").splitlines()
-    dirty = [line for line in status if not line.endswith(ignore or ("\0",))]
+    dirty = [line for line in status if not line.endswith(ignore)]
     return head + ("+changes" if dirty else "")
 
 

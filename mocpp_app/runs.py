@@ -553,7 +553,7 @@ def run_to_dict(
     return {
         "format": RUN_FORMAT,
         "created": created or now_iso(),
-        "software": provenance.software(),  # the code that made it (a report lists the commits)
+        "software": dict(provenance.software()),  # the code that made it (a report lists the commits)
         "structure": problem.structure.describe(),
         "settings": problem.settings.to_dict(),
         "planner": {"name": result.planner, "params": _jsonable(result.params), "seed": result.seed},
