@@ -188,7 +188,8 @@ def test_structure_change_stops_the_flight_then_screenshots(page, bench):
     wait(lambda: bench.state.structure.name == "ssiv", timeout=60)
     wait(lambda: not ip.playback.playing and ip.track is None, timeout=10)
     assert bench.scene.vehicle_position is None and ip.playback.play_btn.disabled
-    assert not any(h.visible for h in ip.camera.images)
+    # the flight's last frame may still be landing when it stops: its images go a moment later
+    wait(lambda: not any(h.visible for h in ip.camera.images), timeout=10)
     page.wait_for_function(  # the page says no snapshot any more
         "() => !/snapshot \\d+ of/.test(document.body.innerText)", timeout=30000
     )
