@@ -102,6 +102,24 @@ def test_cancelled_run_returns_its_partial_front(sphere_problem):
     assert {tuple(p) for p in front} == {tuple(p) for p in seen[-1].front}
 
 
+def test_a_stop_during_the_final_refinement_marks_the_run_cancelled(sphere_problem, monkeypatch):
+    from mocpp_app.planners import refine
+
+    term = Termination()
+    real = refine.refine_plan
+
+    def stopped_midway(*args, **kwargs):  # the stop signal arrives while the first plan is refined
+        term.cancel.set()
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(refine, "refine_plan", stopped_midway)
+    res = Nsga2Planner().solve(sphere_problem, {"generations": 2, "pop_size": 16}, 0, term)
+    assert res.cancelled  # a half-refined run is not a finished one (an experiment reruns it)
+    done = res.extra.get("refined", [])  # a plan refined before the stop was seen is kept
+    assert all(i["stopped"] == "cancelled" for i in done)
+    assert not any("repaired_from" in i for i in done)  # no repair after a stop
+
+
 def test_termination_limits_stop_nsga2(sphere_problem):
     res = Nsga2Planner().solve(sphere_problem, {"pop_size": 16}, 0, Termination(max_evaluations=30))
     assert 30 <= res.evaluations < 30 + 16
@@ -228,10 +246,38 @@ def test_operators_published_is_the_papers_operators_whatever_the_other_params_s
     assert moead.params["mutation"] == "reference" and "refined" not in moead.extra
 
 
+def test_repair_stage_adds_copies_that_see_more_and_keeps_their_sources(sphere_problem):
+    base = {"generations": 3, "pop_size": 16, "refine_evaluations": 40, "refine_plans": 3}
+    plain = Nsga2Planner().solve(sphere_problem, {**base, "repair": False}, 5, Termination())
+    params = {**base, "repair_evaluations": 90}
+    repaired = Nsga2Planner().solve(sphere_problem, params, 5, Termination())  # repair is the default
+    assert repaired.params["repair"] is True
+    info = [i for i in repaired.extra["refined"] if "repaired_from" in i]
+    assert info, "no front plan was repaired"
+    n = len(plain.plans)
+    assert len(repaired.plans) == n + len(info)  # copies are added, their sources stay
+    for old, new in zip(plain.plans, repaired.plans[:n]):  # the refinement before it is unchanged
+        assert (old.coverage_score, old.energy) == (new.coverage_score, new.energy)
+    assert sum(i["evaluations"] for i in info) <= 90
+    for item in info:
+        new, src = repaired.plans[item["plan"]], repaired.plans[item["repaired_from"]]
+        assert item["plan"] >= n and new.waypoint_ids is None
+        assert new.coverage_score < src.coverage_score and new.collisions == 0
+        assert item["start"] == [round(src.coverage_score, 6), round(src.energy, 6)]
+        assert item["viewpoints_inserted"] >= 1
+        assert new.coverage_score <= item["repaired"][0] + 1e-6 and new.energy <= item["repaired"][1] + 1e-6
+        ev = sphere_problem.evaluate(new.waypoints)
+        assert (ev.coverage_score, ev.energy) == pytest.approx((new.coverage_score, new.energy), abs=1e-9)
+    again = Nsga2Planner().solve(sphere_problem, params, 5, Termination())
+    assert _signature(again) == _signature(repaired)  # an evaluation budget: deterministic
+    published = Nsga2Planner().solve(sphere_problem, {**params, "operators": "published"}, 5, Termination())
+    assert published.params["repair"] is False and "refined" not in published.extra
+
+
 def test_refine_stage_replaces_front_plans_by_cheaper_ones_deterministically(sphere_problem):
     from mocpp_app.analysis.hypervolume import hypervolume
 
-    base = {"generations": 3, "pop_size": 16}
+    base = {"generations": 3, "pop_size": 16, "repair": False}
     plain = Nsga2Planner().solve(sphere_problem, {**base, "refine": False}, 5, Termination())
     params = {**base, "refine_evaluations": 40, "refine_plans": 2}
     refined = Nsga2Planner().solve(sphere_problem, params, 5, Termination())  # refine is the default

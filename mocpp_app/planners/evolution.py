@@ -27,7 +27,13 @@ from mocpp_app.planners.operators import Mutation, random_plan
 
 # `--operators published`: the paper's operators exactly, whatever the other parameters' defaults are.
 OPERATOR_PRESETS = ("declared", "published")
-PUBLISHED = {"mutation": "reference", "seed_all": False, "seed_spirals": False, "refine": False}
+PUBLISHED = {
+    "mutation": "reference",
+    "seed_all": False,
+    "seed_spirals": False,
+    "refine": False,
+    "repair": False,
+}
 
 
 def apply_preset(params: dict[str, Any]) -> dict[str, Any]:
@@ -300,6 +306,9 @@ class EvolutionRun:
             **({"refined": refined} if refined else {}),
         }
         elapsed = time.monotonic() - self.started
+        # A stop during the refinement or repair cut them short: the run is not what its parameters
+        # ask for, so it says so (an experiment then runs it again on resume).
+        cancelled = cancelled or self.stop.cancel.is_set()
         return PlannerResult(
             planner, params, seed, plans, self.history, self.evaluations, elapsed, cancelled, info
         )
@@ -313,7 +322,8 @@ def refine_front(
     `refine_evaluations` candidate plans are shared between them in that order (what one leaves
     unused passes on), so the stage is deterministic; `refine_seconds` caps its wall time. A
     refined plan has a coverage score no worse and a lower energy than its source, so it dominates
-    it and takes its place; each is listed with its index and the source's scores ("start")."""
+    it and takes its place; each is listed with its index and the source's scores ("start"). With
+    `repair`, those that miss something then get repaired copies added (`repair_front`)."""
     from mocpp_app.planners.refine import refine_plan
 
     obj = np.array([r.objectives for r in plans], dtype=float).reshape(-1, 2)
@@ -337,6 +347,61 @@ def refine_front(
         if res.energy < plans[i].energy and res.coverage_score <= plans[i].coverage_score:
             out[i] = PlanRecord(res.waypoints, None, res.coverage_score, res.energy, res.collisions)
             info.append({"plan": int(i), "refined_from": int(i), **res.to_dict()})
+    if params.get("repair"):
+        left_s = seconds - (time.monotonic() - started)
+        out, more = repair_front(problem, out, [int(i) for i in front], params, stop, left_s)
+        info.extend(more)
+    return out, info
+
+
+def repair_front(
+    problem,
+    plans: list[PlanRecord],
+    sources: Sequence[int],
+    params: dict[str, Any],
+    stop: Termination,
+    seconds: float,
+) -> tuple[list[PlanRecord], list[dict[str, Any]]]:
+    """plans with a repaired and refined copy added for each of `sources` that misses triangles some
+    plan of the run sees (planners/repair.py): the copy sees more for a little more energy, so it
+    is a new front point, and its source stays. `repair_evaluations` candidate plans (viewpoint
+    insertions, then the copy's refinement) are shared between them in order, as in refine_front;
+    each copy is listed with "repaired_from" (its source's index) and the source's scores."""
+    from mocpp_app.planners.refine import refine_plan
+    from mocpp_app.planners.repair import cover_missed
+
+    todo = [i for i in sources if plans[i].coverage_score > 0]
+    evaluations = int(params.get("repair_evaluations", 0))
+    if not todo or evaluations < 1 or seconds <= 0:
+        return plans, []
+    started = time.monotonic()
+    known = np.logical_or.reduce([ev.covered for ev in problem.evaluate_many([r.waypoints for r in plans])])
+    out, info = list(plans), []
+    for k, i in enumerate(todo):
+        left_s = seconds - (time.monotonic() - started)
+        share = evaluations // (len(todo) - k)
+        if left_s <= 0 or share < 2 or stop.cancel.is_set():
+            break
+        src = plans[i]
+        rep = cover_missed(problem, src.waypoints, known, share // 2, stop.cancel)
+        spent = rep.evaluations
+        if rep.coverage_score < src.coverage_score and not stop.cancel.is_set():
+            res = refine_plan(
+                problem,
+                rep.waypoints,
+                max_seconds=max(seconds - (time.monotonic() - started), 0.0),
+                max_evaluations=share - spent,
+                cancel=stop.cancel,
+            )
+            spent += res.evaluations
+            out.append(PlanRecord(res.waypoints, None, res.coverage_score, res.energy, res.collisions))
+            item = res.to_dict()
+            item["start"] = [round(src.coverage_score, 6), round(src.energy, 6)]
+            item["repaired"] = [round(rep.coverage_score, 6), round(rep.energy, 6)]
+            item["viewpoints_inserted"] = rep.inserted
+            item["evaluations"] = spent
+            info.append({"plan": len(out) - 1, "repaired_from": int(i), **item})
+        evaluations -= spent
     return out, info
 
 

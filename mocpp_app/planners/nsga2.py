@@ -57,6 +57,19 @@ COMMON_PARAMS = (
     Param("refine_seconds", 600.0, "wall-time cap of the final refinement (a safety limit)", 0.0, 3600.0),
     Param("refine_plans", 4, "how many front plans (lowest coverage scores first) to refine", 1, 1000),
     Param(
+        "repair",
+        True,
+        "after refining, add for each refined plan that misses a patch another plan sees a copy that"
+        " flies to see it (then refined)",
+    ),
+    Param(
+        "repair_evaluations",
+        400,
+        "candidate plans the repair scores (viewpoint insertions and the copies' refinement), shared",
+        0,
+        1_000_000,
+    ),
+    Param(
         "operators",
         "declared",
         "declared: the operators the other parameters say; published: the paper's operators exactly "
