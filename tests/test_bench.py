@@ -48,6 +48,21 @@ def test_bench_plan_prints_its_figures(extra, operators, capsys):
     )
 
 
+def test_bench_plan_beside_published_times_both_and_prints_the_ratio(capsys):
+    args = ["bench", "plan", "--structure", "sphere", "--generations", "2", "--resolution", "64", "--quiet"]
+    assert main([*args, "--beside-published"]) == 0
+    lines = dict(line.split(" ", 1) for line in capsys.readouterr().out.strip().splitlines())
+    assert "repair True" in lines["planner"]
+    wall, published = float(lines["wall_s"]), float(lines["published_wall_s"].split()[0])
+    assert published > 0
+    assert float(lines["time_ratio"].split()[0]) == pytest.approx(wall / published, abs=0.06)
+    assert main([*args, "--operators", "published"]) == 0  # the same run alone says the same plans
+    alone = dict(line.split(" ", 1) for line in capsys.readouterr().out.strip().splitlines())
+    assert "refine False repair False" in alone["planner"]
+    key = next(k for k in alone if k.startswith("best_energy_coverage_score_le_"))
+    assert lines[f"published_{key}"] == alone[key].split()[0]
+
+
 def test_record_keeps_one_stamped_section_per_command_line(tmp_path, capsys):
     from mocpp_app.bench._record import HEADER
 

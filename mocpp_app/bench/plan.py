@@ -4,7 +4,10 @@
 
 Prints wall time, real evaluations, distinct edges computed, edge-cache hit rate, edges per second,
 the final hypervolume and the circling front's hypervolume at the same reference point (and their
-ratio), plus the best energy among plans with (near-)complete coverage.
+ratio), plus the best energy among plans with (near-)complete coverage. `--beside-published` then
+runs the same planner and seed with `--operators published` on a fresh problem (no edges memoised)
+and prints its wall time and the ratio of the two: the cost of the default operators, refinement
+and repair, measured on the same host minutes apart.
 """
 
 from __future__ import annotations
@@ -49,6 +52,11 @@ def register(bsub) -> None:
         "--operators",
         choices=("declared", "published"),
         help="published: the paper's operators exactly, no refinement (default: the planner's)",
+    )
+    p.add_argument(
+        "--beside-published",
+        action="store_true",
+        help="then the same run with --operators published on a fresh problem: its time, and the ratio",
     )
     p.add_argument("--out", help="also write the run file here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -102,6 +110,7 @@ def run(args) -> int:
             written, error = write_json_with_fallback(args.out, doc)
             if error:
                 print(f"mocpp: warning: {error}; the run is kept in {show_path(written)}", file=sys.stderr)
+    beside = _published_beside(args, params) if args.beside_published else None
     used = doc["planner"]["params"]
     best, best_circ = near_complete_energy(result.objectives()), near_complete_energy(circ)
     lines = [
@@ -110,7 +119,8 @@ def run(args) -> int:
         f"workers {problem.visibility.workers}",
         f"planner {args.planner} seeded {args.seeded} seed {args.seed}"
         f" generations {result.extra.get('generations', '-')}"
-        f" mutation {used['mutation']} seed_spirals {used['seed_spirals']} refine {used.get('refine')}",
+        f" mutation {used['mutation']} seed_spirals {used['seed_spirals']} refine {used.get('refine')}"
+        f" repair {used.get('repair')}",
         f"wall_s {wall:.1f}",
         cpu_share_line(cpu0, cpu1) + " (steal: time the hypervisor gave to others)",
         f"reference_point_s {t_ref:.2f}",
@@ -137,5 +147,34 @@ def run(args) -> int:
             f" refine_evaluations {sum(r['evaluations'] for r in refined)}"
             f" refine_new_edges {sum(r['new_edges'] for r in refined)}"
         )
+    if beside is not None:
+        pub_wall, pub_best = beside
+        lines += [
+            f"published_wall_s {pub_wall:.1f} (--operators published, same seed, fresh problem)",
+            f"published_best_energy_coverage_score_le_{NEAR_COMPLETE_SCORE} {pub_best:.2f}",
+            f"time_ratio {wall / max(pub_wall, 1e-9):.2f} (this run / the published one)",
+        ]
     sys.stdout.write("\n".join(lines) + "\n")
     return 0
+
+
+def _published_beside(args, params: dict) -> tuple[float, float]:
+    """(wall s, near-complete energy) of the same run with --operators published, on a fresh problem
+    (its own edge memo: nothing computed by the first run is reused)."""
+    from mocpp_app.analysis.hypervolume import near_complete_energy, reference_point
+    from mocpp_app.commands.progress import PlanProgressBar
+    from mocpp_app.planners.base import Termination
+    from mocpp_app.planners.runner import execute
+
+    params = {**params, "operators": "published"}
+    if args.planner == "nsga2":
+        limit = {"max_generations": args.generations}
+    else:
+        limit = {"max_evaluations": args.evaluations}
+    with problem_from_args(args) as problem:
+        reference_point(problem)  # before the clock, as for the first run (it scores the sweeps)
+        t0 = time.perf_counter()
+        with PlanProgressBar(f"bench {args.planner} {problem.structure.name} published", args.quiet) as bar:
+            result, _ = execute(problem, args.planner, params, args.seed, Termination(**limit), bar)
+        wall = time.perf_counter() - t0
+    return wall, near_complete_energy(result.objectives())
