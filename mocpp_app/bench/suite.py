@@ -21,7 +21,7 @@ QUICK = [
     ["grid"],
 ]
 FULL = [
-    ["plan", "--structure", "sphere"],
+    ["plan", "--structure", "sphere", "--beside-published"],  # issue 17: the time ratio
     ["plan", "--structure", "ssiv"],
     ["plan", "--structure", "manifold"],
     ["sampling", "--structure", "sphere"],
