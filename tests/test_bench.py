@@ -18,6 +18,25 @@ def test_cpu_share_splits_busy_idle_and_steal():
     assert now is None or (len(now) == 8 and all(x >= 0 for x in now))
 
 
+def test_tree_cpu_seconds_counts_live_child_processes():
+    import subprocess
+    import sys
+
+    from mocpp_app.bench._host import tree_cpu_seconds
+
+    before = tree_cpu_seconds()
+    burn = "import time\nwhile time.process_time() < 0.4: pass\nprint('done', flush=True)\ntime.sleep(30)"
+    child = subprocess.Popen([sys.executable, "-c", burn], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "done"  # it has used 0.4 s of CPU and is still alive
+        after = tree_cpu_seconds()
+    finally:
+        child.kill()
+        child.wait()
+    assert before is not None and after is not None
+    assert after - before >= 0.35
+
+
 def _declared(name: str):
     from mocpp_app.planners.nsga2 import Nsga2Planner
 
@@ -55,7 +74,10 @@ def test_bench_plan_beside_published_times_both_and_prints_the_ratio(capsys):
     assert "repair True" in lines["planner"]
     wall, published = float(lines["wall_s"]), float(lines["published_wall_s"].split()[0])
     assert published > 0
-    assert float(lines["time_ratio"].split()[0]) == pytest.approx(wall / published, abs=0.06)
+    assert float(lines["time_ratio"].split()[0]) == pytest.approx(wall / published, rel=0.1)  # 0.1 s printed
+    cpu, cpu_published = float(lines["cpu_s"].split()[0]), float(lines["published_cpu_s"])
+    assert cpu > 0 and cpu_published > 0  # Linux: this process and its coverage workers
+    assert float(lines["cpu_ratio"].split()[0]) == pytest.approx(cpu / cpu_published, rel=0.02, abs=0.01)
     assert main([*args, "--operators", "published"]) == 0  # the same run alone says the same plans
     alone = dict(line.split(" ", 1) for line in capsys.readouterr().out.strip().splitlines())
     assert "refine False repair False" in alone["planner"]

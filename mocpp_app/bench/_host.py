@@ -38,6 +38,42 @@ def cpu_share_line(start: list[int] | None, end: list[int] | None) -> str:
     return f"host_cpu busy {busy / total:.0%} idle {idle / total:.0%} steal {steal / total:.0%}"
 
 
+def tree_cpu_seconds() -> float | None:
+    """CPU seconds (user + system) used so far by this process and its live descendants (the coverage
+    workers), from /proc; None off Linux. Unlike wall time it does not count what the hypervisor or
+    other processes took, so a ratio of two runs' deltas holds on a loaded host."""
+    try:
+        parent: dict[int, int] = {}
+        ticks: dict[int, int] = {}
+        for entry in Path("/proc").iterdir():
+            if not entry.name.isdigit():
+                continue
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:  # it exited meanwhile
+                continue
+            fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (comm) "
+            pid = int(entry.name)
+            parent[pid] = int(fields[1])
+            ticks[pid] = int(fields[11]) + int(fields[12])  # utime, stime
+        hz = os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+    me = os.getpid()
+    if me not in ticks:
+        return None
+    tree, todo = {me}, [me]
+    children: dict[int, list[int]] = {}
+    for pid, ppid in parent.items():
+        children.setdefault(ppid, []).append(pid)
+    while todo:
+        for child in children.get(todo.pop(), []):
+            if child not in tree:
+                tree.add(child)
+                todo.append(child)
+    return sum(ticks[p] for p in tree) / hz
+
+
 @dataclass
 class ChildRun:
     """What a benchmark's fresh child process did: exit code, wall seconds, peak RSS (its own, from

@@ -71,7 +71,7 @@ def run(args) -> int:
         near_complete_energy,
         reference_point,
     )
-    from mocpp_app.bench._host import cpu_share_line, cpu_times
+    from mocpp_app.bench._host import cpu_share_line, cpu_times, tree_cpu_seconds
     from mocpp_app.commands.progress import PlanProgressBar
     from mocpp_app.planners.base import Termination
     from mocpp_app.planners.runner import execute
@@ -94,10 +94,11 @@ def run(args) -> int:
         else:
             params["evaluations"] = args.evaluations
             term = Termination(max_evaluations=args.evaluations)
-        t1, cpu0 = time.perf_counter(), cpu_times()
+        t1, cpu0, tree0 = time.perf_counter(), cpu_times(), tree_cpu_seconds()
         with PlanProgressBar(f"bench {args.planner} {problem.structure.name}", args.quiet) as bar:
             result, doc = execute(problem, args.planner, params, args.seed, term, bar)
-        wall, cpu1 = time.perf_counter() - t1, cpu_times()
+        wall, cpu1, tree1 = time.perf_counter() - t1, cpu_times(), tree_cpu_seconds()
+        cpu_s = tree1 - tree0 if tree0 is not None and tree1 is not None else None
         edges = problem.visibility.edges_computed
         hits, misses = problem.cache.hits, problem.cache.misses
         vis_s = problem.visibility.seconds
@@ -122,6 +123,7 @@ def run(args) -> int:
         f" mutation {used['mutation']} seed_spirals {used['seed_spirals']} refine {used.get('refine')}"
         f" repair {used.get('repair')}",
         f"wall_s {wall:.1f}",
+        f"cpu_s {_seconds(cpu_s)} (this process and its coverage workers)",
         cpu_share_line(cpu0, cpu1) + " (steal: time the hypervisor gave to others)",
         f"reference_point_s {t_ref:.2f}",
         f"real_evaluations {result.evaluations}",
@@ -148,20 +150,28 @@ def run(args) -> int:
             f" refine_new_edges {sum(r['new_edges'] for r in refined)}"
         )
     if beside is not None:
-        pub_wall, pub_best = beside
+        pub_wall, pub_cpu, pub_best = beside
+        cpu_ratio = f"{cpu_s / pub_cpu:.2f}" if cpu_s is not None and pub_cpu else "unknown"
         lines += [
             f"published_wall_s {pub_wall:.1f} (--operators published, same seed, fresh problem)",
+            f"published_cpu_s {_seconds(pub_cpu)}",
             f"published_best_energy_coverage_score_le_{NEAR_COMPLETE_SCORE} {pub_best:.2f}",
-            f"time_ratio {wall / max(pub_wall, 1e-9):.2f} (this run / the published one)",
+            f"time_ratio {wall / max(pub_wall, 1e-9):.2f} (wall; this run / the published one)",
+            f"cpu_ratio {cpu_ratio} (CPU time: holds when the host is loaded or stolen from)",
         ]
     sys.stdout.write("\n".join(lines) + "\n")
     return 0
 
 
-def _published_beside(args, params: dict) -> tuple[float, float]:
-    """(wall s, near-complete energy) of the same run with --operators published, on a fresh problem
-    (its own edge memo: nothing computed by the first run is reused)."""
+def _seconds(value: float | None) -> str:
+    return "unknown" if value is None else f"{value:.2f}"
+
+
+def _published_beside(args, params: dict) -> tuple[float, float | None, float]:
+    """(wall s, CPU s, near-complete energy) of the same run with --operators published, on a fresh
+    problem (its own edge memo and workers: nothing computed by the first run is reused)."""
     from mocpp_app.analysis.hypervolume import near_complete_energy, reference_point
+    from mocpp_app.bench._host import tree_cpu_seconds
     from mocpp_app.commands.progress import PlanProgressBar
     from mocpp_app.planners.base import Termination
     from mocpp_app.planners.runner import execute
@@ -173,8 +183,9 @@ def _published_beside(args, params: dict) -> tuple[float, float]:
         limit = {"max_evaluations": args.evaluations}
     with problem_from_args(args) as problem:
         reference_point(problem)  # before the clock, as for the first run (it scores the sweeps)
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), tree_cpu_seconds()
         with PlanProgressBar(f"bench {args.planner} {problem.structure.name} published", args.quiet) as bar:
             result, _ = execute(problem, args.planner, params, args.seed, Termination(**limit), bar)
-        wall = time.perf_counter() - t0
-    return wall, near_complete_energy(result.objectives())
+        wall, cpu1 = time.perf_counter() - t0, tree_cpu_seconds()
+    cpu = cpu1 - cpu0 if cpu0 is not None and cpu1 is not None else None
+    return wall, cpu, near_complete_energy(result.objectives())
