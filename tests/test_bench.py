@@ -69,8 +69,9 @@ def test_bench_plan_prints_its_figures(extra, operators, capsys):
 
 def test_bench_plan_beside_published_times_both_and_prints_the_ratio(capsys):
     args = ["bench", "plan", "--structure", "sphere", "--generations", "2", "--resolution", "64", "--quiet"]
-    assert main([*args, "--beside-published"]) == 0
+    assert main([*args, "--beside-published", "--repeats", "2"]) == 0
     lines = dict(line.split(" ", 1) for line in capsys.readouterr().out.strip().splitlines())
+    assert lines["repeats"].startswith("2 ")
     assert "repair True" in lines["planner"]
     wall, published = float(lines["wall_s"]), float(lines["published_wall_s"].split()[0])
     assert published > 0

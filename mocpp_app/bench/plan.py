@@ -58,6 +58,13 @@ def register(bsub) -> None:
         action="store_true",
         help="then the same run with --operators published on a fresh problem: its time, and the ratio",
     )
+    p.add_argument(
+        "--repeats",
+        type=int_at_least(1),
+        default=1,
+        help="with --beside-published: time each of the two runs this many times, alternately, and"
+        " compare the fastest of each (default 1)",
+    )
     p.add_argument("--out", help="also write the run file here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_settings_options(p)
@@ -111,7 +118,14 @@ def run(args) -> int:
             written, error = write_json_with_fallback(args.out, doc)
             if error:
                 print(f"mocpp: warning: {error}; the run is kept in {show_path(written)}", file=sys.stderr)
-    beside = _published_beside(args, params) if args.beside_published else None
+    first_wall, beside = wall, None
+    if args.beside_published:
+        beside = [_timed_run(args, {**params, "operators": "published"})]
+        for _ in range(args.repeats - 1):  # alternately, so a slow spell of the host hits both
+            again = _timed_run(args, params)
+            wall = min(wall, again[0])
+            cpu_s = None if cpu_s is None or again[1] is None else min(cpu_s, again[1])
+            beside.append(_timed_run(args, {**params, "operators": "published"}))
     used = doc["planner"]["params"]
     best, best_circ = near_complete_energy(result.objectives()), near_complete_energy(circ)
     lines = [
@@ -130,7 +144,7 @@ def run(args) -> int:
         f"distinct_edges_computed {edges}",
         f"cache_hit_rate {hits / max(hits + misses, 1):.3f} (hits {hits}, misses {misses})",
         f"edges_per_s {edges / max(vis_s, 1e-9):.2f}"
-        f" (coverage time {vis_s:.1f} s, {vis_s / max(wall, 1e-9):.0%} of wall)",
+        f" (coverage time {vis_s:.1f} s, {vis_s / max(first_wall, 1e-9):.0%} of wall)",
         f"frames_rendered {frames} ({1000 * vis_s / max(frames, 1):.2f} ms/frame,"
         f" {frames / max(edges, 1):.1f} frames/edge)",
         f"reference_point {ref[0]:.2f} {ref[1]:.3f}",
@@ -150,9 +164,12 @@ def run(args) -> int:
             f" refine_new_edges {sum(r['new_edges'] for r in refined)}"
         )
     if beside is not None:
-        pub_wall, pub_cpu, pub_best = beside
+        pub_wall, pub_best = min(b[0] for b in beside), beside[0][2]
+        cpus = [b[1] for b in beside]
+        pub_cpu = None if None in cpus else min(cpus)
         cpu_ratio = f"{cpu_s / pub_cpu:.2f}" if cpu_s is not None and pub_cpu else "unknown"
         lines += [
+            f"repeats {args.repeats} (wall and CPU figures: the fastest of each run's repeats)",
             f"published_wall_s {pub_wall:.1f} (--operators published, same seed, fresh problem)",
             f"published_cpu_s {_seconds(pub_cpu)}",
             f"published_best_energy_coverage_score_le_{NEAR_COMPLETE_SCORE} {pub_best:.2f}",
@@ -167,24 +184,25 @@ def _seconds(value: float | None) -> str:
     return "unknown" if value is None else f"{value:.2f}"
 
 
-def _published_beside(args, params: dict) -> tuple[float, float | None, float]:
-    """(wall s, CPU s, near-complete energy) of the same run with --operators published, on a fresh
-    problem (its own edge memo and workers: nothing computed by the first run is reused)."""
+def _timed_run(args, params: dict) -> tuple[float, float | None, float]:
+    """(wall s, CPU s, near-complete energy) of a run with `params` on a fresh problem (its own edge
+    memo and workers: nothing an earlier run computed is reused); the reference point is computed
+    before the clock starts, as for the first run (it scores the sweeps)."""
     from mocpp_app.analysis.hypervolume import near_complete_energy, reference_point
     from mocpp_app.bench._host import tree_cpu_seconds
     from mocpp_app.commands.progress import PlanProgressBar
     from mocpp_app.planners.base import Termination
     from mocpp_app.planners.runner import execute
 
-    params = {**params, "operators": "published"}
     if args.planner == "nsga2":
         limit = {"max_generations": args.generations}
     else:
         limit = {"max_evaluations": args.evaluations}
+    label = "published" if params.get("operators") == "published" else "again"
     with problem_from_args(args) as problem:
-        reference_point(problem)  # before the clock, as for the first run (it scores the sweeps)
+        reference_point(problem)
         t0, cpu0 = time.perf_counter(), tree_cpu_seconds()
-        with PlanProgressBar(f"bench {args.planner} {problem.structure.name} published", args.quiet) as bar:
+        with PlanProgressBar(f"bench {args.planner} {problem.structure.name} {label}", args.quiet) as bar:
             result, _ = execute(problem, args.planner, params, args.seed, Termination(**limit), bar)
         wall, cpu1 = time.perf_counter() - t0, tree_cpu_seconds()
     cpu = cpu1 - cpu0 if cpu0 is not None and cpu1 is not None else None

@@ -21,7 +21,7 @@ QUICK = [
     ["grid"],
 ]
 FULL = [
-    ["plan", "--structure", "sphere", "--beside-published"],  # issue 17: the time ratio
+    ["plan", "--structure", "sphere", "--beside-published", "--repeats", "3"],  # issue 17: the time ratio
     ["plan", "--structure", "ssiv"],
     ["plan", "--structure", "manifold"],
     ["sampling", "--structure", "sphere"],
