@@ -431,8 +431,8 @@ BENCH_SCRIPT = textwrap.dedent(
                 time.sleep(0.05)
             bench.state.start_run("nsga2", {"pop_size": 8, "seeded": False, "generations": 100000}, 0)
             print("run started", flush=True)
-            while True:
-                time.sleep(3600)
+            while True:  # in 1 s slices, as `mocpp serve` waits: a signal that another thread took
+                time.sleep(1.0)  # is only acted on when the main thread next wakes
         finally:  # as `mocpp serve` does
             bench.stop()
 
