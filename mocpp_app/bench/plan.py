@@ -97,15 +97,13 @@ def run(args) -> int:
         params = {k: v for k, v in params.items() if v is not None}  # the rest: planner defaults
         if args.planner == "nsga2":
             params["generations"] = args.generations
-            term = Termination(max_generations=args.generations)
         else:
             params["evaluations"] = args.evaluations
-            term = Termination(max_evaluations=args.evaluations)
         t1, cpu0, tree0 = time.perf_counter(), cpu_times(), tree_cpu_seconds()
         with PlanProgressBar(f"bench {args.planner} {problem.structure.name}", args.quiet) as bar:
-            result, doc = execute(problem, args.planner, params, args.seed, term, bar)
-        wall, cpu1, tree1 = time.perf_counter() - t1, cpu_times(), tree_cpu_seconds()
-        cpu_s = tree1 - tree0 if tree0 is not None and tree1 is not None else None
+            result, doc = execute(problem, args.planner, params, args.seed, _termination(args), bar)
+        wall, cpu1 = time.perf_counter() - t1, cpu_times()
+        cpu_s = _since(tree0, tree_cpu_seconds())
         edges = problem.visibility.edges_computed
         hits, misses = problem.cache.hits, problem.cache.misses
         vis_s = problem.visibility.seconds
@@ -184,6 +182,20 @@ def _seconds(value: float | None) -> str:
     return "unknown" if value is None else f"{value:.2f}"
 
 
+def _since(start: float | None, end: float | None) -> float | None:
+    """CPU seconds between two tree_cpu_seconds() readings (None where /proc could not be read)."""
+    return None if start is None or end is None else end - start
+
+
+def _termination(args):
+    """The run's limit: generations for NSGA-II, real evaluations for MOEA/D."""
+    from mocpp_app.planners.base import Termination
+
+    if args.planner == "nsga2":
+        return Termination(max_generations=args.generations)
+    return Termination(max_evaluations=args.evaluations)
+
+
 def _timed_run(args, params: dict) -> tuple[float, float | None, float]:
     """(wall s, CPU s, near-complete energy) of a run with `params` on a fresh problem (its own edge
     memo and workers: nothing an earlier run computed is reused); the reference point is computed
@@ -191,19 +203,13 @@ def _timed_run(args, params: dict) -> tuple[float, float | None, float]:
     from mocpp_app.analysis.hypervolume import near_complete_energy, reference_point
     from mocpp_app.bench._host import tree_cpu_seconds
     from mocpp_app.commands.progress import PlanProgressBar
-    from mocpp_app.planners.base import Termination
     from mocpp_app.planners.runner import execute
 
-    if args.planner == "nsga2":
-        limit = {"max_generations": args.generations}
-    else:
-        limit = {"max_evaluations": args.evaluations}
     label = "published" if params.get("operators") == "published" else "again"
     with problem_from_args(args) as problem:
         reference_point(problem)
         t0, cpu0 = time.perf_counter(), tree_cpu_seconds()
         with PlanProgressBar(f"bench {args.planner} {problem.structure.name} {label}", args.quiet) as bar:
-            result, _ = execute(problem, args.planner, params, args.seed, Termination(**limit), bar)
-        wall, cpu1 = time.perf_counter() - t0, tree_cpu_seconds()
-    cpu = cpu1 - cpu0 if cpu0 is not None and cpu1 is not None else None
+            result, _ = execute(problem, args.planner, params, args.seed, _termination(args), bar)
+        wall, cpu = time.perf_counter() - t0, _since(cpu0, tree_cpu_seconds())
     return wall, cpu, near_complete_energy(result.objectives())
