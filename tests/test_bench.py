@@ -157,3 +157,18 @@ def test_bench_sampling_sets_our_plans_beside_the_papers_sample_plans():
     assert lines[1].endswith("energy 120.00") and "(0.28, 106)" in lines[1]
     assert lines[2].endswith("energy 61.00")
     assert _beside_the_paper("sphere", result) == []
+
+
+def test_bench_coverage_limits_ratio_is_the_median_over_fresh_engines(capsys):
+    import re
+
+    args = ["bench", "coverage", "--structure", "sphere", "--edges", "2", "--resolution", "64"]
+    assert main([*args, "--no-embree", "--quiet", "--limits-engines", "3"]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if "quality limits" in x)
+    without, with_, ratio = (
+        float(v) for v in re.search(r"without ([\d.]+), with ([\d.]+), ratio ([\d.]+)", line).groups()
+    )
+    each = [float(v) for v in re.search(r"median of 3 engines: ([\d. ]+)\)", line).group(1).split()]
+    assert len(each) == 3 and each == sorted(each) and ratio == each[1]
+    # the median engine's own times, as printed (rounded to 0.01 ms)
+    assert (with_ - 0.005) / (without + 0.005) - 5e-4 <= ratio <= (with_ + 0.005) / (without - 0.005) + 5e-4

@@ -53,6 +53,14 @@ def register(bsub) -> None:
         " those given, else --max-incidence-deg 60 --max-gsd-mm 8)",
     )
     p.add_argument(
+        "--limits-engines",
+        type=int_at_least(1),
+        default=LIMITS_ENGINES,
+        metavar="N",
+        help=f"engines the quality-limits ratio is measured on, each built afresh; the median is"
+        f" printed (default {LIMITS_ENGINES}: one engine's ratio depends on where its buffers landed)",
+    )
+    p.add_argument(
         "--edges", type=int_at_least(1), default=20, help="random collision-free grid edges (default 20)"
     )
     p.add_argument("--main", default="raster", choices=ENGINE_CHOICES[1:], help="engine to measure")
@@ -174,11 +182,23 @@ def run(args) -> int:
         print(f"area-weighted precision: {precision:.4f}")
     if not args.no_limits:
         limits = s.limits if s.has_limits else BENCH_LIMITS
-        off, on = limits_cost(main, a, b, s.cameras(), structure.centre, s.snapshot_spacing, limits)
+        costs = []
+        for k in range(args.limits_engines):
+            engine = main if k == 0 else make_engine(args.main, structure.vertices, structure.faces)
+            costs.append(limits_cost(engine, a, b, s.cameras(), structure.centre, s.snapshot_spacing, limits))
+            if engine is not main and hasattr(engine, "close"):
+                engine.close()
+        ratios = sorted(on / off for off, on in costs)
+        off, on = min(costs, key=lambda c: abs(c[1] / c[0] - ratios[len(ratios) // 2]))
+        each = (
+            f" (median of {len(ratios)} engines: {' '.join(f'{r:.3f}' for r in ratios)})"
+            if len(ratios) > 1
+            else ""
+        )
         print(
             f"{args.main} quality limits ms/frame (CPU; --max-incidence-deg {limits[0]:g}"
             f" --max-gsd-mm {limits[1]:g}): without {1000 * off / frames:.2f},"
-            f" with {1000 * on / frames:.2f}, ratio {on / off:.3f}"
+            f" with {1000 * on / frames:.2f}, ratio {on / off:.3f}{each}"
         )
     if args.memory:
         per_m = 1e6 / max(structure.triangles, 1)
@@ -196,13 +216,18 @@ def run(args) -> int:
 
 # The limits the quality line uses when none are given (issue 23's example: 60 deg, 8 mm).
 BENCH_LIMITS = (60.0, 8.0)
+# Engines the limits' ratio is measured on. Two engines of the same code in one process, timed
+# interleaved edge by edge, gave 1.101 and 1.171 on the manifold (then 1.137 and 1.092 in another
+# process): the ratio is a property of the engine instance (where its buffers landed), not only of
+# the shaders, so one engine's figure is one draw.
+LIMITS_ENGINES = 3
 
 
-def limits_cost(engine, a, b, cameras, centre, spacing: float, limits, reps: int = 5) -> tuple[float, float]:
+def limits_cost(engine, a, b, cameras, centre, spacing: float, limits, reps: int = 3) -> tuple[float, float]:
     """CPU seconds of the engine on the same edges' views without and with the quality limits,
     interleaved edge by edge, each the sum over edges of the fastest of `reps` (a ratio that holds
-    on a loaded machine: other processes' time is not counted; with 2 reps the manifold's ratio
-    varied 1.13-1.18 between runs minutes apart on an idle host)."""
+    on a loaded machine: other processes' time is not counted, and a host that slows down slows
+    both alike). What still varies is the engine instance: see LIMITS_ENGINES."""
     pairs = [
         tuple(edge_views(p, q, cameras, centre, spacing, lim) for lim in ((0.0, 0.0), tuple(limits)))
         for p, q in zip(a, b)
