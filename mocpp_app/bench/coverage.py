@@ -58,7 +58,7 @@ def register(bsub) -> None:
         default=LIMITS_ENGINES,
         metavar="N",
         help=f"engines the quality-limits ratio is measured on, each built afresh; the median is"
-        f" printed (default {LIMITS_ENGINES}: one engine's ratio depends on where its buffers landed)",
+        f" printed (default {LIMITS_ENGINES}: the ratio varies from one engine instance to the next)",
     )
     p.add_argument(
         "--edges", type=int_at_least(1), default=20, help="random collision-free grid edges (default 20)"
@@ -218,8 +218,8 @@ def run(args) -> int:
 BENCH_LIMITS = (60.0, 8.0)
 # Engines the limits' ratio is measured on. Two engines of the same code in one process, timed
 # interleaved edge by edge, gave 1.101 and 1.171 on the manifold (then 1.137 and 1.092 in another
-# process): the ratio is a property of the engine instance (where its buffers landed), not only of
-# the shaders, so one engine's figure is one draw.
+# process): the ratio is a property of the engine instance as well as of the shaders (the cause is
+# not known; where its buffers land in memory is one guess), so one engine's figure is one draw.
 LIMITS_ENGINES = 3
 
 
