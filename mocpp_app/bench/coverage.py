@@ -188,8 +188,9 @@ def run(args) -> int:
             costs.append(limits_cost(engine, a, b, s.cameras(), structure.centre, s.snapshot_spacing, limits))
             if engine is not main and hasattr(engine, "close"):
                 engine.close()
-        ratios = sorted(on / off for off, on in costs)
-        off, on = min(costs, key=lambda c: abs(c[1] / c[0] - ratios[len(ratios) // 2]))
+        costs.sort(key=lambda c: c[1] / c[0])
+        off, on = costs[len(costs) // 2]  # the median engine's own times
+        ratios = [c[1] / c[0] for c in costs]
         each = (
             f" (median of {len(ratios)} engines: {' '.join(f'{r:.3f}' for r in ratios)})"
             if len(ratios) > 1
