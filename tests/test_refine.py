@@ -241,3 +241,30 @@ def test_incremental_pricing_equals_whole_path_energies(n):
     assert list(energies) == sorted(energies)
     below = float(np.median(energies)) if len(energies) else 0.0
     assert all(e < below for e in rf.priced(cands, 0.1, 1.0, floor, below)[2])
+
+
+def test_a_continued_refinement_does_not_score_again_what_failed(sphere_problem, monkeypatch):
+    """Calls sharing a RefineMemory continue one search: the second does not score again the
+    candidates the first found wanting, where a fresh call on the same plan does."""
+    levels = level_plans(sphere_problem)
+    plan = sphere_problem.grid.points[levels[len(levels) // 2]]
+    scored: list[set[bytes]] = []
+    real = sphere_problem.evaluate_many
+
+    def recording(plans):
+        scored[-1].update(np.asarray(p, dtype=float).tobytes() for p in plans)
+        return real(plans)
+
+    monkeypatch.setattr(sphere_problem, "evaluate_many", recording)
+
+    def run(points, memory):
+        scored.append(set())
+        res = rf.refine_plan(sphere_problem, points, max_seconds=None, max_evaluations=24, memory=memory)
+        return res, scored[-1] - {np.asarray(points, dtype=float).tobytes()}
+
+    memory = rf.RefineMemory()
+    first, a = run(plan, memory)
+    assert memory.failed and memory.cap == pytest.approx(first.start_coverage_score, abs=1e-9)
+    _, continued = run(first.waypoints, memory)
+    _, fresh = run(first.waypoints, None)
+    assert len(a & continued) < len(a & fresh)

@@ -71,3 +71,29 @@ def test_viewpoints_face_the_patch_with_the_cameras_that_can(sphere_problem):
         assert eye[2] > centroids[:, 2].max() + sphere_problem.settings.safety_buffer
         assert np.hypot(*(eye[:2] - centroids[top, :2]).T).min() < 0.5  # above a triangle of it
         assert abs(along[2]) < 1e-12 and np.linalg.norm(along) == pytest.approx(1.0)
+
+
+def test_insertions_are_priced_at_every_position_ends_included():
+    # a straight run along x; a viewpoint past its end is cheapest appended (one leg, no turn back)
+    from mocpp_app.energy import path_energy
+
+    points = np.c_[np.arange(6.0) * 2.0, np.zeros(6), np.full(6, 5.0)]
+    idx = rp.inserted_at(len(points), 2)
+    assert idx.shape == (7, 8)
+    assert list(idx[0]) == [6, 7, 0, 1, 2, 3, 4, 5] and list(idx[6]) == [0, 1, 2, 3, 4, 5, 6, 7]
+    assert list(idx[3]) == [0, 1, 2, 6, 7, 3, 4, 5]
+    for eye in (np.array([13.0, 0.0, 5.0]), np.array([5.0, 3.0, 5.0]), np.array([-1.0, -1.0, 6.0])):
+        along = np.array([1.0, 0.0, 0.0])
+        got = rp.insertions(points, eye, along, 0.1, 1.0)
+        energies = [path_energy(p, 0.1, 1.0) for p in got]
+        assert energies == sorted(energies) and len(got) == 3 * rp.INSERT_POSITIONS
+        # brute force: every form at every position
+        step = rp.PASS_HALF_LENGTH * along
+        every = [
+            np.concatenate([points[:i], ins, points[i:]])
+            for ins in (eye[None], np.array([eye - step, eye + step]), np.array([eye + step, eye - step]))
+            for i in range(len(points) + 1)
+        ]
+        assert energies[0] == pytest.approx(min(path_energy(p, 0.1, 1.0) for p in every), abs=1e-12)
+    got = rp.insertions(points, np.array([13.0, 0.0, 5.0]), np.array([1.0, 0.0, 0.0]), 0.1, 1.0)
+    assert np.array_equal(got[0][:-1], points)  # appended after the last waypoint

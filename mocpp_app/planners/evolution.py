@@ -24,6 +24,7 @@ from mocpp_app.planners.base import (
     Termination,
 )
 from mocpp_app.planners.operators import Mutation, random_plan
+from mocpp_app.planners.refine import RefineMemory
 
 # `--operators published`: the paper's operators exactly, whatever the other parameters' defaults are.
 OPERATOR_PRESETS = ("declared", "published")
@@ -314,6 +315,9 @@ class EvolutionRun:
         )
 
 
+REPAIR_ROUND = 40  # evaluations per round of the repaired copies' best-first refinement
+
+
 def refine_front(
     problem, plans: list[PlanRecord], params: dict[str, Any], stop: Termination
 ) -> tuple[list[PlanRecord], list[dict[str, Any]]]:
@@ -364,9 +368,18 @@ def repair_front(
 ) -> tuple[list[PlanRecord], list[dict[str, Any]]]:
     """plans with a repaired and refined copy added for each of `sources` that misses triangles some
     plan of the run sees (planners/repair.py): the copy sees more for a little more energy, so it
-    is a new front point, and its source stays. `repair_evaluations` candidate plans (viewpoint
-    insertions, then the copy's refinement) are shared between them in order, as in refine_front;
-    each copy is listed with "repaired_from" (its source's index) and the source's scores."""
+    is a new front point, and its source stays. Each copy is listed with "repaired_from" (its
+    source's index) and the source's scores.
+
+    `repair_evaluations` candidate plans are shared: each source first gets its viewpoint
+    insertions (at most half its equal share), then what is left refines the copies best first, in
+    rounds of REPAIR_ROUND evaluations, each to the cheapest copy not yet at a local optimum (a
+    copy's refinement goes on finding savings long after an equal share ends: on the sphere, a
+    repaired copy at energy 35.1 refined by 40 evaluations ended at 34.9, by 200 at 30.8). The
+    20 default sphere runs of docs/experiments/sphere, their repair replayed offline at 360
+    evaluations: near-complete energy median 31.56 with rounds to the cheapest copy, 32.73 with
+    rounds in turn, 32.80 with rounds to the copy nearest the front, 33.08 with equal shares.
+    Deterministic."""
     from mocpp_app.planners.refine import refine_plan
     from mocpp_app.planners.repair import cover_missed
 
@@ -375,34 +388,72 @@ def repair_front(
     if not todo or evaluations < 1 or seconds <= 0:
         return plans, []
     started = time.monotonic()
+
+    def left_s() -> float:
+        return max(seconds - (time.monotonic() - started), 0.0)
+
     known = np.logical_or.reduce([ev.covered for ev in problem.evaluate_many([r.waypoints for r in plans])])
-    out, info = list(plans), []
-    for k, i in enumerate(todo):
-        left_s = seconds - (time.monotonic() - started)
-        share = evaluations // (len(todo) - k)
-        if left_s <= 0 or share < 2 or stop.cancel.is_set():
+    copies: list[RepairedCopy] = []
+    for i in todo:
+        if left_s() <= 0 or stop.cancel.is_set():
             break
-        src = plans[i]
-        rep = cover_missed(problem, src.waypoints, known, share // 2, stop.cancel)
-        spent = rep.evaluations
-        if rep.coverage_score < src.coverage_score and not stop.cancel.is_set():
-            res = refine_plan(
-                problem,
-                rep.waypoints,
-                max_seconds=max(seconds - (time.monotonic() - started), 0.0),
-                max_evaluations=share - spent,
-                cancel=stop.cancel,
-            )
-            spent += res.evaluations
-            out.append(PlanRecord(res.waypoints, None, res.coverage_score, res.energy, res.collisions))
-            item = res.to_dict()
-            item["start"] = [round(src.coverage_score, 6), round(src.energy, 6)]
-            item["repaired"] = [round(rep.coverage_score, 6), round(rep.energy, 6)]
-            item["viewpoints_inserted"] = rep.inserted
-            item["evaluations"] = spent
-            info.append({"plan": len(out) - 1, "repaired_from": int(i), **item})
-        evaluations -= spent
+        rep = cover_missed(problem, plans[i].waypoints, known, evaluations // (2 * len(todo)), stop.cancel)
+        evaluations -= rep.evaluations
+        if rep.coverage_score < plans[i].coverage_score:
+            record = PlanRecord(rep.waypoints, None, rep.coverage_score, rep.energy, rep.collisions)
+            copies.append(RepairedCopy(i, rep, record))
+    while evaluations > 0 and left_s() > 0 and not stop.cancel.is_set():
+        growing = [c for c in copies if not c.converged]
+        if not growing:
+            break
+        c = min(growing, key=lambda c: c.record.energy)
+        res = refine_plan(
+            problem,
+            c.record.waypoints,
+            max_seconds=left_s(),
+            max_evaluations=min(REPAIR_ROUND, evaluations),
+            cancel=stop.cancel,
+            memory=c.memory,
+        )
+        evaluations -= res.evaluations
+        c.rounds.append(res)
+        c.converged = res.stopped == "converged" or res.evaluations == 0
+        c.record = PlanRecord(res.waypoints, None, res.coverage_score, res.energy, res.collisions)
+    out, info = list(plans), []
+    for c in copies:
+        out.append(c.record)
+        info.append({"plan": len(out) - 1, "repaired_from": c.source, **c.summary(plans[c.source])})
     return out, info
+
+
+@dataclass
+class RepairedCopy:
+    """A repaired copy of a front plan in repair_front, and its refinement so far (in rounds)."""
+
+    source: int  # the index of the plan it was copied from
+    repair: Any  # planners/repair.py's RepairResult
+    record: PlanRecord  # the copy as it is now
+    memory: RefineMemory = field(default_factory=RefineMemory)  # carried from round to round
+    rounds: list = field(default_factory=list)  # RefineResult of each round
+    converged: bool = False
+
+    def summary(self, src: PlanRecord) -> dict[str, Any]:
+        """What the run file says of the copy (as refine_front's items, plus the repair's figures)."""
+        moves: dict[str, int] = {}
+        for res in self.rounds:
+            for kind, count in res.moves.items():
+                moves[kind] = moves.get(kind, 0) + count
+        return {
+            "start": [round(src.coverage_score, 6), round(src.energy, 6)],
+            "moves": moves,
+            "evaluations": self.repair.evaluations + sum(r.evaluations for r in self.rounds),
+            "new_edges": sum(r.new_edges for r in self.rounds),
+            "elapsed_s": round(sum(r.elapsed_s for r in self.rounds), 3),
+            "stopped": self.rounds[-1].stopped if self.rounds else "evaluations",
+            "repaired": [round(self.repair.coverage_score, 6), round(self.repair.energy, 6)],
+            "viewpoints_inserted": self.repair.inserted,
+            "refine_rounds": len(self.rounds),
+        }
 
 
 def merge_plans(

@@ -64,7 +64,7 @@ COMMON_PARAMS = (
     ),
     Param(
         "repair_evaluations",
-        120,
+        360,
         "candidate plans the repair scores (viewpoint insertions and the copies' refinement), shared",
         0,
         1_000_000,

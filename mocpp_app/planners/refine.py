@@ -97,6 +97,19 @@ class RefineResult:
         }
 
 
+@dataclass
+class RefineMemory:
+    """What a refinement carries from one call to the next on the same plan (refine_plan's
+    `memory`): the coverage cap of the first call, and the candidates that failed since the plan
+    last changed. Without it a new call starts by scoring again the best-ranked candidates the last
+    one already found wanting: on the sphere, a repaired copy refined in 5 calls of 40 evaluations
+    went from 35.06 to 34.46, in one call of 200 to 30.80."""
+
+    cap: float | None = None
+    failed: set[bytes] = field(default_factory=set)  # candidates (by the stretch they change)
+    since_clear: int = 0  # moves accepted since `failed` was last emptied
+
+
 # -- candidate moves ---------------------------------------------------------------------------------
 @dataclass
 class Candidates:
@@ -348,6 +361,7 @@ def refine_plan(
     batch: int = 8,
     min_edge: float = 0.5,
     kinds: tuple[str, ...] = MOVE_KINDS,
+    memory: RefineMemory | None = None,
 ) -> RefineResult:
     """Refine one plan (grid IDs or (N, 3) positions) on `problem`; see the module docstring.
 
@@ -357,7 +371,8 @@ def refine_plan(
     `batch` candidates with disjoint stretches are scored per engine call (their new edges render
     together); every one that passes is combined greedily (each combination re-scored). No new edge
     is shorter than `min_edge` metres (or than the plan's own shortest edge, if shorter); `kinds`
-    picks the moves tried (MOVE_KINDS)."""
+    picks the moves tried (MOVE_KINDS). A `memory` given to successive calls, each on the previous
+    one's result, makes them continue one search instead of restarting it (RefineMemory)."""
     unknown = set(kinds) - set(MOVE_KINDS)
     if unknown or not kinds:
         raise MocppError(f"refine: moves must be some of {', '.join(MOVE_KINDS)}, got {', '.join(kinds)}")
@@ -375,11 +390,13 @@ def refine_plan(
     misses0 = problem.cache.misses
     first = problem.evaluate(points)
     cur, cur_ev = points, first
-    cap = first.coverage_score + SCORE_TOL
+    memory = RefineMemory() if memory is None else memory
+    if memory.cap is None:
+        memory.cap = first.coverage_score + SCORE_TOL
+    cap = memory.cap
     moves = dict.fromkeys(MOVE_KINDS, 0)
     evaluations, accepted = 0, 0
-    failed: set[bytes] = set()  # candidates (by the stretch they change) that failed
-    since_clear = 0  # moves accepted since `failed` was last emptied
+    failed = memory.failed
     stopped = "converged"
     local = tuple(k for k in kinds if k in LOCAL_KINDS)
     tiers = [t for t in (local, tuple(k for k in kinds if k in REORDER_KINDS)) if t]
@@ -474,9 +491,9 @@ def refine_plan(
                 break
         if not passed:
             why = limit()
-            if why is None and failed and since_clear:
+            if why is None and failed and memory.since_clear:
                 failed.clear()  # the plan changed since they failed: give them one more look
-                since_clear = 0
+                memory.since_clear = 0
                 continue
             stopped = why or "converged"
             break
@@ -497,7 +514,7 @@ def refine_plan(
                 chosen.append((kind2, stretch2))
                 new_path, ev = both, both_ev
         cur, cur_ev = new_path, ev
-        since_clear += 1
+        memory.since_clear += 1
         for kind, _ in chosen:
             moves[kind] += 1
             accepted += 1

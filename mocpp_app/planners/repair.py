@@ -30,10 +30,11 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from mocpp_app.coverage.views import camera_axes, yawed
+from mocpp_app.energy import path_energies
 
 STANDOFFS = (0.3, 0.5)  # fractions of a camera's useful range
 PASS_HALF_LENGTH = 1.0  # metres either side of the viewpoint along the pass
-INSERT_POSITIONS = 2  # path positions tried per viewpoint, cheapest detours first
+INSERT_POSITIONS = 2  # path positions tried per viewpoint and insert form, cheapest first
 PATCHES_PER_STEP = 2  # largest untried patches given candidates per step
 MIN_FACING = 0.5  # a camera is used when its axis is within 60 degrees of facing the patch
 
@@ -110,21 +111,30 @@ def viewpoints(problem, tris: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]
     return out
 
 
-def insertions(points: np.ndarray, eye: np.ndarray, along: np.ndarray) -> list[np.ndarray]:
-    """The path with the viewpoint inserted where the detour is shortest: as one waypoint, and as a
-    pass either way along `along`."""
-    detour = (
-        np.linalg.norm(points[:-1] - eye, axis=1)
-        + np.linalg.norm(points[1:] - eye, axis=1)
-        - np.linalg.norm(points[1:] - points[:-1], axis=1)
-    )
+def inserted_at(n: int, m: int) -> np.ndarray:
+    """(n + 1, n + m) indices into a table of n path points then m new ones: row i is the path with
+    the new points inserted before point i (row n: after the last)."""
+    j = np.arange(n + m)[None, :]
+    i = np.arange(n + 1)[:, None]
+    return np.where(j < i, j, np.where(j < i + m, n + j - i, j - m))
+
+
+def insertions(
+    points: np.ndarray, eye: np.ndarray, along: np.ndarray, w_trans: float, w_rot: float
+) -> list[np.ndarray]:
+    """The path with the viewpoint inserted where it adds the least energy: as one waypoint, and as
+    a pass either way along `along`, at every position of the open path, its two ends included (a
+    viewpoint past an end costs one leg and one turn, not a detour there and back). Every position
+    is priced by the energy model (turns included, one vectorised batch per form); the
+    INSERT_POSITIONS cheapest of each form are kept, cheapest first."""
     step = PASS_HALF_LENGTH * along
-    inserts = (eye[None], np.array([eye - step, eye + step]), np.array([eye + step, eye - step]))
-    return [
-        np.concatenate([points[: i + 1], ins, points[i + 1 :]])
-        for i in np.argsort(detour, kind="stable")[:INSERT_POSITIONS]
-        for ins in inserts
-    ]
+    out: list[tuple[float, np.ndarray]] = []
+    for ins in (eye[None], np.array([eye - step, eye + step]), np.array([eye + step, eye - step])):
+        paths = np.concatenate([points, ins])[inserted_at(len(points), len(ins))]
+        energies = path_energies(paths, w_trans, w_rot)
+        cheapest = np.argsort(energies, kind="stable")[:INSERT_POSITIONS]
+        out.extend((float(energies[i]), paths[i]) for i in cheapest)
+    return [p for _, p in sorted(out, key=lambda t: t[0])]
 
 
 def cover_missed(
@@ -159,7 +169,7 @@ def cover_missed(
                     or not problem.distance.segments_clear(ends[:-1], ends[1:], s.safety_buffer).all()
                 ):
                     continue
-                cands.extend(insertions(cur, eye, along))
+                cands.extend(insertions(cur, eye, along, s.w_trans, s.w_rot))
         cands = cands[: max_evaluations - evaluations]
         evs = problem.evaluate_many(cands) if cands else []
         evaluations += len(cands)
