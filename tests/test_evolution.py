@@ -309,3 +309,36 @@ def test_refine_stage_replaces_front_plans_by_cheaper_ones_deterministically(sph
     last = refined.history[-1]  # the history ends at the refined front (at the run's reference point)
     assert "refined" in last.message
     assert last.hypervolume == pytest.approx(hypervolume(front, reference_point(sphere_problem)))
+
+
+def test_repair_refines_the_cheapest_copy_first_in_rounds(sphere_problem):
+    """repair_front's refinement rounds go to the cheapest repaired copy until it converges; the
+    copies' evaluations stay within the budget and each says how many rounds it had."""
+    import threading
+    import types
+
+    from mocpp_app.planners.base import PlanRecord
+    from mocpp_app.planners.circling import level_plans
+    from mocpp_app.planners.evolution import REPAIR_ROUND, repair_front
+
+    points = sphere_problem.grid.points
+    levels = sorted(level_plans(sphere_problem), key=lambda ids: points[ids][:, 2].mean())
+    plans = []
+    for ids in levels[-3:-1]:  # two loops below the top: each misses part of the cap
+        ev = sphere_problem.evaluate(points[ids])
+        plans.append(PlanRecord(points[ids], None, ev.coverage_score, ev.energy, ev.collisions))
+    top = points[levels[-1]]  # the run "knows" the cap: the top loop sees it
+    ev = sphere_problem.evaluate(top)
+    plans.append(PlanRecord(top, None, ev.coverage_score, ev.energy, ev.collisions))
+    stop = types.SimpleNamespace(cancel=threading.Event())
+    budget = 3 * REPAIR_ROUND
+    out, info = repair_front(sphere_problem, plans, [0, 1], {"repair_evaluations": budget}, stop, 600.0)
+    assert len(info) == 2 and len(out) == len(plans) + 2
+    assert sum(i["evaluations"] for i in info) <= budget
+    cheap, dear = sorted(info, key=lambda i: i["repaired"][1])
+    assert cheap["refine_rounds"] >= 1
+    assert dear["refine_rounds"] == 0 or cheap["stopped"] == "converged"
+    for item in info:
+        new = out[item["plan"]]
+        assert new.coverage_score <= item["repaired"][0] + 1e-6 and new.energy <= item["repaired"][1] + 1e-6
+        assert new.coverage_score < plans[item["repaired_from"]].coverage_score
