@@ -115,9 +115,8 @@ def test_a_stop_during_the_final_refinement_marks_the_run_cancelled(sphere_probl
     monkeypatch.setattr(refine, "refine_plan", stopped_midway)
     res = Nsga2Planner().solve(sphere_problem, {"generations": 2, "pop_size": 16}, 0, term)
     assert res.cancelled  # a half-refined run is not a finished one (an experiment reruns it)
-    done = res.extra.get("refined", [])  # a plan refined before the stop was seen is kept
-    assert all(i["stopped"] == "cancelled" for i in done)
-    assert not any("repaired_from" in i for i in done)  # no repair after a stop
+    done = res.extra.get("refined", [])  # a plan refined or repaired before the stop was seen is kept
+    assert all(i["stopped"] == "cancelled" for i in done)  # ... and says it was not finished
 
 
 def test_termination_limits_stop_nsga2(sphere_problem):
@@ -342,3 +341,44 @@ def test_repair_refines_the_cheapest_copy_first_in_rounds(sphere_problem):
         new = out[item["plan"]]
         assert new.coverage_score <= item["repaired"][0] + 1e-6 and new.energy <= item["repaired"][1] + 1e-6
         assert new.coverage_score < plans[item["repaired_from"]].coverage_score
+
+
+def test_a_front_plan_a_repaired_copy_dominates_is_not_refined(sphere_problem):
+    """The repair comes first: the loop just below the top, repaired, sees more than that loop and
+    the top one flown together, for less energy, so that pair is not refined (its share is saved,
+    not passed on) and the loop is."""
+    import threading
+    import types
+
+    from mocpp_app.planners.base import PlanRecord
+    from mocpp_app.planners.circling import level_plans
+    from mocpp_app.planners.evolution import refine_front
+
+    points = sphere_problem.grid.points
+    levels = [
+        points[ids] for ids in sorted(level_plans(sphere_problem), key=lambda ids: points[ids][:, 2].mean())
+    ]
+
+    def record(p):
+        ev = sphere_problem.evaluate(p)
+        return PlanRecord(p, None, ev.coverage_score, ev.energy, ev.collisions)
+
+    loop, pair = record(levels[-2]), record(np.concatenate([levels[-1], levels[-2]]))
+    assert pair.coverage_score < loop.coverage_score and pair.energy > loop.energy  # both on the front
+    params = {
+        "refine_plans": 2,
+        "refine_evaluations": 40,
+        "refine_seconds": 600.0,
+        "repair": True,
+        "repair_evaluations": 120,
+    }
+    stop = types.SimpleNamespace(cancel=threading.Event())
+    out, info = refine_front(sphere_problem, [loop, pair], params, stop)
+    refined = [i for i in info if "refined_from" in i]
+    assert [i["refined_from"] for i in refined] == [0]
+    assert refined[0]["evaluations"] <= 20  # its own share: the pair's was saved
+    assert out[1] is pair
+    copies = [i for i in info if "repaired_from" in i]
+    assert [i["repaired_from"] for i in copies] == [0]
+    copy = out[copies[0]["plan"]]
+    assert copy.coverage_score <= pair.coverage_score and copy.energy <= pair.energy

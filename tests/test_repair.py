@@ -85,8 +85,9 @@ def test_insertions_are_priced_at_every_position_ends_included():
     for eye in (np.array([13.0, 0.0, 5.0]), np.array([5.0, 3.0, 5.0]), np.array([-1.0, -1.0, 6.0])):
         along = np.array([1.0, 0.0, 0.0])
         got = rp.insertions(points, eye, along, 0.1, 1.0)
-        energies = [path_energy(p, 0.1, 1.0) for p in got]
+        energies = [path_energy(p, 0.1, 1.0) for _, p in got]
         assert energies == sorted(energies) and len(got) == 3 * rp.INSERT_POSITIONS
+        assert energies == pytest.approx([e for e, _ in got], abs=1e-12)  # the prices are the paths'
         # brute force: every form at every position
         step = rp.PASS_HALF_LENGTH * along
         every = [
@@ -96,4 +97,26 @@ def test_insertions_are_priced_at_every_position_ends_included():
         ]
         assert energies[0] == pytest.approx(min(path_energy(p, 0.1, 1.0) for p in every), abs=1e-12)
     got = rp.insertions(points, np.array([13.0, 0.0, 5.0]), np.array([1.0, 0.0, 0.0]), 0.1, 1.0)
-    assert np.array_equal(got[0][:-1], points)  # appended after the last waypoint
+    assert np.array_equal(got[0][1][:-1], points)  # appended after the last waypoint
+
+
+def test_a_step_scores_cheapest_first_and_stops_when_none_left_can_beat_the_best(sphere_problem, loop):
+    # known: the top cap. The step's choice is the best rate of all its candidates, found sooner
+    start = sphere_problem.evaluate(loop)
+    areas = np.asarray(sphere_problem.face_areas, dtype=float)
+    centroids = sphere_problem.structure.vertices[sphere_problem.structure.faces].mean(axis=1)
+    missed = ~start.covered & (centroids[:, 2] > centroids[:, 2].max() - 1.5)
+    todo = sorted(rp.patches(sphere_problem.structure.faces, missed), key=lambda p: -areas[p].sum())
+    cands = rp.candidates(sphere_problem, loop, todo[: rp.PATCHES_PER_STEP])
+    assert len(cands) >= 3 * 2 and [e for e, _ in cands] == sorted(e for e, _ in cands)
+    most_gain = min(start.coverage_score, areas[missed].sum() / areas.sum())
+    best, scored = rp.best_insertion(sphere_problem, start, cands, most_gain, 10_000, batch=2)
+    rates = []
+    for e in sphere_problem.evaluate_many([p for _, p in cands]):
+        gain = start.coverage_score - e.coverage_score
+        if gain > 1e-12 and e.collisions <= start.collisions:
+            rates.append((e.energy - start.energy) / gain)
+    assert best is not None and best[0] == pytest.approx(min(rates), rel=1e-12)
+    assert scored < len(cands) and scored % 2 == 0
+    capped, n = rp.best_insertion(sphere_problem, start, cands, most_gain, 3)
+    assert n == 3  # the budget caps the candidates scored

@@ -326,34 +326,50 @@ def refine_front(
     `refine_evaluations` candidate plans are shared between them in that order (what one leaves
     unused passes on), so the stage is deterministic; `refine_seconds` caps its wall time. A
     refined plan has a coverage score no worse and a lower energy than its source, so it dominates
-    it and takes its place; each is listed with its index and the source's scores ("start"). With
-    `repair`, those that miss something then get repaired copies added (`repair_front`)."""
+    it and takes its place; each is listed with its index and the source's scores ("start").
+
+    With `repair`, each of them that misses something another plan sees first gets a repaired copy
+    (FrontRepair: a viewpoint inserted, a few candidates scored), and a plan a copy already
+    dominates is not refined (its share is saved, not passed on): its refinement would chase a
+    point the copy's own refinement improves on. On the sphere that was the complete plan of
+    every run, a long one whose refinement took a third of the stage's rendering. A refined plan's
+    copy is made again from it; then the copies are refined best first (FrontRepair.finish)."""
     from mocpp_app.planners.refine import refine_plan
 
     obj = np.array([r.objectives for r in plans], dtype=float).reshape(-1, 2)
     if not len(obj):
         return plans, []
     front = np.flatnonzero(np.asarray(moocore.is_nondominated(obj), dtype=bool))
-    front = front[np.lexsort((obj[front, 1], obj[front, 0]))][: int(params["refine_plans"])]
+    front = [int(i) for i in front[np.lexsort((obj[front, 1], obj[front, 0]))][: int(params["refine_plans"])]]
     evaluations = int(params.get("refine_evaluations", 400))
     seconds = float(params["refine_seconds"])
     started = time.monotonic()
+
+    def left_s() -> float:
+        return max(seconds - (time.monotonic() - started), 0.0)
+
+    repair = (
+        FrontRepair.start(problem, plans, front, params, stop, left_s()) if params.get("repair") else None
+    )
     out, info = list(plans), []
     for k, i in enumerate(front):
-        left_s = seconds - (time.monotonic() - started)
         share = evaluations // (len(front) - k)
-        if left_s <= 0 or share < 1 or stop.cancel.is_set():
+        if left_s() <= 0 or share < 1 or stop.cancel.is_set():
             break
+        if repair is not None and repair.dominates(plans[i]):
+            evaluations -= share
+            continue
         res = refine_plan(
-            problem, plans[i].waypoints, max_seconds=left_s, max_evaluations=share, cancel=stop.cancel
+            problem, plans[i].waypoints, max_seconds=left_s(), max_evaluations=share, cancel=stop.cancel
         )
         evaluations -= res.evaluations
         if res.energy < plans[i].energy and res.coverage_score <= plans[i].coverage_score:
             out[i] = PlanRecord(res.waypoints, None, res.coverage_score, res.energy, res.collisions)
             info.append({"plan": int(i), "refined_from": int(i), **res.to_dict()})
-    if params.get("repair"):
-        left_s = seconds - (time.monotonic() - started)
-        out, more = repair_front(problem, out, [int(i) for i in front], params, stop, left_s)
+            if repair is not None:
+                repair.make(i, out[i], left_s())
+    if repair is not None:
+        out, more = repair.finish(out, left_s())
         info.extend(more)
     return out, info
 
@@ -367,63 +383,119 @@ def repair_front(
     seconds: float,
 ) -> tuple[list[PlanRecord], list[dict[str, Any]]]:
     """plans with a repaired and refined copy added for each of `sources` that misses triangles some
-    plan of the run sees (planners/repair.py): the copy sees more for a little more energy, so it
-    is a new front point, and its source stays. Each copy is listed with "repaired_from" (its
-    source's index) and the source's scores.
-
-    `repair_evaluations` candidate plans are shared: each source first gets its viewpoint
-    insertions (at most half its equal share), then what is left refines the copies best first, in
-    rounds of REPAIR_ROUND evaluations, each to the cheapest copy not yet at a local optimum (a
-    copy's refinement goes on finding savings long after an equal share ends: on the sphere, a
-    repaired copy at energy 35.1 refined by 40 evaluations ended at 34.9, by 200 at 30.8). The
-    20 default sphere runs of docs/experiments/sphere, their repair replayed offline at 360
-    evaluations: near-complete energy median 31.56 with rounds to the cheapest copy, 32.73 with
-    rounds in turn, 32.80 with rounds to the copy nearest the front, 33.08 with equal shares.
-    Deterministic."""
-    from mocpp_app.planners.refine import refine_plan
-    from mocpp_app.planners.repair import cover_missed
-
-    todo = [i for i in sources if plans[i].coverage_score > 0]
-    evaluations = int(params.get("repair_evaluations", 0))
-    if not todo or evaluations < 1 or seconds <= 0:
-        return plans, []
+    plan of the run sees (FrontRepair, without refining the sources first)."""
     started = time.monotonic()
+    repair = FrontRepair.start(problem, plans, sources, params, stop, seconds)
+    return repair.finish(plans, max(seconds - (time.monotonic() - started), 0.0))
 
-    def left_s() -> float:
-        return max(seconds - (time.monotonic() - started), 0.0)
 
-    known = np.logical_or.reduce([ev.covered for ev in problem.evaluate_many([r.waypoints for r in plans])])
-    copies: list[RepairedCopy] = []
-    for i in todo:
-        if left_s() <= 0 or stop.cancel.is_set():
-            break
-        rep = cover_missed(problem, plans[i].waypoints, known, evaluations // (2 * len(todo)), stop.cancel)
-        evaluations -= rep.evaluations
-        if rep.coverage_score < plans[i].coverage_score:
+@dataclass
+class FrontRepair:
+    """Repaired copies of front plans (planners/repair.py) and their refinement: each copy sees
+    more than its source for a little more energy, so it is a new front point, and its source stays.
+
+    `repair_evaluations` candidate plans are shared: each copy's viewpoint insertions get at most
+    half an equal share, then what is left refines the copies best first, in rounds of
+    REPAIR_ROUND evaluations, each to the cheapest copy not yet at a local optimum (a copy's
+    refinement goes on finding savings long after an equal share ends: on the sphere, a repaired
+    copy at energy 35.1 refined by 40 evaluations ended at 34.9, by 200 at 30.8). The 20 default
+    sphere runs of docs/experiments/sphere, their repair replayed offline at 360 evaluations:
+    near-complete energy median 31.56 with rounds to the cheapest copy, 32.73 with rounds in turn,
+    32.80 with rounds to the copy nearest the front, 33.08 with equal shares. Deterministic."""
+
+    problem: Any
+    stop: Termination
+    known: np.ndarray  # (F,) bool: what some plan of the run sees
+    budget: int  # repair evaluations left
+    per_copy: int  # the insertions' cap per copy
+    copies: dict[int, RepairedCopy] = field(default_factory=dict)  # by source index
+
+    @classmethod
+    def start(
+        cls,
+        problem,
+        plans: list[PlanRecord],
+        sources: Sequence[int],
+        params: dict[str, Any],
+        stop: Termination,
+        seconds: float,
+    ) -> FrontRepair:
+        """Copies of `sources` that miss something, made from them as they are."""
+        todo = [int(i) for i in sources if plans[i].coverage_score > 0]
+        budget = int(params.get("repair_evaluations", 0))
+        known = np.zeros(len(problem.face_areas), dtype=bool)
+        if todo and budget > 0:
+            known = np.logical_or.reduce(
+                [ev.covered for ev in problem.evaluate_many([r.waypoints for r in plans])]
+            )
+        repair = cls(problem, stop, known, budget, budget // (2 * max(len(todo), 1)))
+        started = time.monotonic()
+        for i in todo:
+            repair.make(i, plans[i], seconds - (time.monotonic() - started))
+        return repair
+
+    def make(self, source: int, plan: PlanRecord, seconds: float) -> None:
+        """(Re)make the copy of plan `source` from `plan` (its current version)."""
+        from mocpp_app.planners.repair import cover_missed
+
+        if plan.coverage_score <= 0 or self.budget < 1 or seconds <= 0 or self.stop.cancel.is_set():
+            return
+        cap = min(self.per_copy, self.budget)
+        rep = cover_missed(self.problem, plan.waypoints, self.known, cap, self.stop.cancel)
+        self.budget -= rep.evaluations
+        old = self.copies.get(source)
+        spent = rep.evaluations + (old.insert_evaluations if old else 0)
+        if rep.coverage_score < plan.coverage_score:
             record = PlanRecord(rep.waypoints, None, rep.coverage_score, rep.energy, rep.collisions)
-            copies.append(RepairedCopy(i, rep, record))
-    while evaluations > 0 and left_s() > 0 and not stop.cancel.is_set():
-        growing = [c for c in copies if not c.converged]
-        if not growing:
-            break
-        c = min(growing, key=lambda c: c.record.energy)
-        res = refine_plan(
-            problem,
-            c.record.waypoints,
-            max_seconds=left_s(),
-            max_evaluations=min(REPAIR_ROUND, evaluations),
-            cancel=stop.cancel,
-            memory=c.memory,
+            self.copies[source] = RepairedCopy(source, rep, record, spent)
+        elif old is not None:
+            old.insert_evaluations = spent
+
+    def dominates(self, plan: PlanRecord) -> bool:
+        """Whether some copy is at least as good as `plan` in both objectives."""
+        return any(
+            c.record.coverage_score <= plan.coverage_score and c.record.energy <= plan.energy
+            for c in self.copies.values()
         )
-        evaluations -= res.evaluations
-        c.rounds.append(res)
-        c.converged = res.stopped == "converged" or res.evaluations == 0
-        c.record = PlanRecord(res.waypoints, None, res.coverage_score, res.energy, res.collisions)
-    out, info = list(plans), []
-    for c in copies:
-        out.append(c.record)
-        info.append({"plan": len(out) - 1, "repaired_from": c.source, **c.summary(plans[c.source])})
-    return out, info
+
+    def finish(
+        self, plans: list[PlanRecord], seconds: float
+    ) -> tuple[list[PlanRecord], list[dict[str, Any]]]:
+        """plans with the copies, refined best first, added; each listed with "repaired_from" (its
+        source's index) and the source's scores in `plans`."""
+        from mocpp_app.planners.refine import refine_plan
+
+        started = time.monotonic()
+
+        def left_s() -> float:
+            return max(seconds - (time.monotonic() - started), 0.0)
+
+        copies = list(self.copies.values())
+        while self.budget > 0 and left_s() > 0 and not self.stop.cancel.is_set():
+            growing = [c for c in copies if not c.converged]
+            if not growing:
+                break
+            c = min(growing, key=lambda c: c.record.energy)
+            res = refine_plan(
+                self.problem,
+                c.record.waypoints,
+                max_seconds=left_s(),
+                max_evaluations=min(REPAIR_ROUND, self.budget),
+                cancel=self.stop.cancel,
+                memory=c.memory,
+            )
+            self.budget -= res.evaluations
+            c.rounds.append(res)
+            c.converged = res.stopped == "converged" or res.evaluations == 0
+            c.record = PlanRecord(res.waypoints, None, res.coverage_score, res.energy, res.collisions)
+        out, info = list(plans), []
+        for c in copies:
+            out.append(c.record)
+            item = {"plan": len(out) - 1, "repaired_from": c.source, **c.summary(plans[c.source])}
+            if self.stop.cancel.is_set() and not c.converged:
+                item["stopped"] = "cancelled"  # made (and kept) before the stop, not refined to the end
+            info.append(item)
+        return out, info
 
 
 @dataclass
@@ -433,6 +505,7 @@ class RepairedCopy:
     source: int  # the index of the plan it was copied from
     repair: Any  # planners/repair.py's RepairResult
     record: PlanRecord  # the copy as it is now
+    insert_evaluations: int  # candidates its viewpoint insertions scored (each time it was made)
     memory: RefineMemory = field(default_factory=RefineMemory)  # carried from round to round
     rounds: list = field(default_factory=list)  # RefineResult of each round
     converged: bool = False
@@ -446,7 +519,7 @@ class RepairedCopy:
         return {
             "start": [round(src.coverage_score, 6), round(src.energy, 6)],
             "moves": moves,
-            "evaluations": self.repair.evaluations + sum(r.evaluations for r in self.rounds),
+            "evaluations": self.insert_evaluations + sum(r.evaluations for r in self.rounds),
             "new_edges": sum(r.new_edges for r in self.rounds),
             "elapsed_s": round(sum(r.elapsed_s for r in self.rounds), 3),
             "stopped": self.rounds[-1].stopped if self.rounds else "evaluations",

@@ -36,6 +36,7 @@ STANDOFFS = (0.3, 0.5)  # fractions of a camera's useful range
 PASS_HALF_LENGTH = 1.0  # metres either side of the viewpoint along the pass
 INSERT_POSITIONS = 2  # path positions tried per viewpoint and insert form, cheapest first
 PATCHES_PER_STEP = 2  # largest untried patches given candidates per step
+BATCH = 8  # candidates scored per engine call, cheapest first (their new edges render together)
 MIN_FACING = 0.5  # a camera is used when its axis is within 60 degrees of facing the patch
 
 
@@ -121,12 +122,12 @@ def inserted_at(n: int, m: int) -> np.ndarray:
 
 def insertions(
     points: np.ndarray, eye: np.ndarray, along: np.ndarray, w_trans: float, w_rot: float
-) -> list[np.ndarray]:
+) -> list[tuple[float, np.ndarray]]:
     """The path with the viewpoint inserted where it adds the least energy: as one waypoint, and as
     a pass either way along `along`, at every position of the open path, its two ends included (a
     viewpoint past an end costs one leg and one turn, not a detour there and back). Every position
     is priced by the energy model (turns included, one vectorised batch per form); the
-    INSERT_POSITIONS cheapest of each form are kept, cheapest first."""
+    INSERT_POSITIONS cheapest of each form are kept, as (energy, path), cheapest first."""
     step = PASS_HALF_LENGTH * along
     out: list[tuple[float, np.ndarray]] = []
     for ins in (eye[None], np.array([eye - step, eye + step]), np.array([eye + step, eye - step])):
@@ -134,7 +135,56 @@ def insertions(
         energies = path_energies(paths, w_trans, w_rot)
         cheapest = np.argsort(energies, kind="stable")[:INSERT_POSITIONS]
         out.extend((float(energies[i]), paths[i]) for i in cheapest)
-    return [p for _, p in sorted(out, key=lambda t: t[0])]
+    return sorted(out, key=lambda t: t[0])
+
+
+def candidates(problem, points: np.ndarray, todo: list[np.ndarray]) -> list[tuple[float, np.ndarray]]:
+    """(energy, path) of every insertion into `points` of a clear viewpoint of each patch in `todo`
+    (above the structure's base, its pass outside the safety buffer), cheapest first."""
+    s = problem.settings
+    base = problem.structure.vertices[:, 2].min()  # no waypoint below the structure's base
+    out: list[tuple[float, np.ndarray]] = []
+    for tris in todo:
+        for eye, along in viewpoints(problem, tris):
+            ends = np.array([eye - PASS_HALF_LENGTH * along, eye, eye + PASS_HALF_LENGTH * along])
+            if ends[:, 2].min() < base:
+                continue
+            if not problem.distance.segments_clear(ends[:-1], ends[1:], s.safety_buffer).all():
+                continue
+            out.extend(insertions(points, eye, along, s.w_trans, s.w_rot))
+    return sorted(out, key=lambda t: t[0])
+
+
+def best_insertion(
+    problem,
+    ev,
+    cands: list[tuple[float, np.ndarray]],
+    most_gain: float,
+    max_evaluations: int,
+    cancel: threading.Event | None = None,
+    batch: int = BATCH,
+) -> tuple[tuple[float, np.ndarray, object] | None, int]:
+    """The candidate (rate, path, Evaluation) adding the least energy per coverage score gained over
+    the plan scored `ev`, no collision added, and the candidates scored. `cands` are scored cheapest
+    first, `batch` at a time, until none left can beat the best rate found, taking a candidate that
+    adds energy E to gain at most `most_gain` (its rate is then at least E / most_gain). Scoring them
+    all spent most of the repair's budget on detours dearer than the first good one."""
+    best, evaluations = None, 0
+    for at in range(0, len(cands), batch):
+        chunk = cands[at : at + batch][: max_evaluations - evaluations]
+        if not chunk or (best is not None and (chunk[0][0] - ev.energy) / most_gain >= best[0]):
+            break
+        evs = problem.evaluate_many([path for _, path in chunk])
+        evaluations += len(chunk)
+        for (_, cand), e in zip(chunk, evs):
+            gain = ev.coverage_score - e.coverage_score
+            if gain > 1e-12 and e.collisions <= ev.collisions:
+                rate = (e.energy - ev.energy) / gain
+                if best is None or rate < best[0]:
+                    best = (rate, cand, e)
+        if cancel is not None and cancel.is_set():
+            break
+    return best, evaluations
 
 
 def cover_missed(
@@ -145,41 +195,27 @@ def cover_missed(
     cancel: threading.Event | None = None,
 ) -> RepairResult:
     """Insert viewpoints into `points` (N, 3) for the patches it misses among the `known` (F,) bool
-    triangles, one patch per step, each step the candidate with the least energy added per area
-    gained, until none is left, none gains, or `max_evaluations` candidates have been scored."""
-    s = problem.settings
-    base = problem.structure.vertices[:, 2].min()  # no waypoint below the structure's base
+    triangles, one patch per step (the PATCHES_PER_STEP largest untried give candidates), each step
+    the candidate with the least energy added per area gained (`best_insertion`, taking a detour to
+    gain at most the known triangles missed: what no plan of the run sees, a detour made for another
+    patch rarely does, and then little), until none is left, none gains, or `max_evaluations`
+    candidates have been scored."""
     areas = np.asarray(problem.face_areas, dtype=float)
+    total = max(float(areas.sum()), 1e-300)
     cur = np.asarray(points, dtype=float)
     ev = problem.evaluate(cur)
     tried: set[int] = set()  # patches (by their first triangle) no candidate helped
     evaluations = inserted = 0
     while evaluations < max_evaluations and not (cancel is not None and cancel.is_set()):
-        todo = [p for p in patches(problem.structure.faces, known & ~ev.covered) if int(p[0]) not in tried]
+        missed = known & ~ev.covered
+        todo = [p for p in patches(problem.structure.faces, missed) if int(p[0]) not in tried]
         if not todo:
             break
-        todo.sort(key=lambda p: -float(areas[p].sum()))
-        todo = todo[:PATCHES_PER_STEP]
-        cands = []
-        for tris in todo:
-            for eye, along in viewpoints(problem, tris):
-                ends = np.array([eye - PASS_HALF_LENGTH * along, eye, eye + PASS_HALF_LENGTH * along])
-                if (
-                    ends[:, 2].min() < base
-                    or not problem.distance.segments_clear(ends[:-1], ends[1:], s.safety_buffer).all()
-                ):
-                    continue
-                cands.extend(insertions(cur, eye, along, s.w_trans, s.w_rot))
-        cands = cands[: max_evaluations - evaluations]
-        evs = problem.evaluate_many(cands) if cands else []
-        evaluations += len(cands)
-        best = None
-        for cand, e in zip(cands, evs):
-            gain = ev.coverage_score - e.coverage_score
-            if gain > 1e-12 and e.collisions <= ev.collisions:
-                rate = (e.energy - ev.energy) / gain
-                if best is None or rate < best[0]:
-                    best = (rate, cand, e)
+        todo = sorted(todo, key=lambda p: -float(areas[p].sum()))[:PATCHES_PER_STEP]
+        most_gain = max(min(ev.coverage_score, float(areas[missed].sum()) / total), 1e-300)
+        cands = candidates(problem, cur, todo)
+        best, n = best_insertion(problem, ev, cands, most_gain, max_evaluations - evaluations, cancel)
+        evaluations += n
         if best is None:
             tried.update(int(p[0]) for p in todo)
             continue
