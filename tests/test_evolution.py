@@ -345,8 +345,8 @@ def test_repair_refines_the_cheapest_copy_first_in_rounds(sphere_problem):
 
 def test_a_front_plan_a_repaired_copy_dominates_is_not_refined(sphere_problem):
     """The repair comes first: the loop just below the top, repaired, sees more than that loop and
-    the top one flown together, for less energy, so that pair is not refined (its share is saved,
-    not passed on) and the loop is."""
+    the top one flown together, for less energy; the pair has nothing to repair (the run knows
+    nothing it misses), so it is not refined (its share is saved, not passed on), and the loop is."""
     import threading
     import types
 

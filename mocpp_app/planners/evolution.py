@@ -329,11 +329,13 @@ def refine_front(
     it and takes its place; each is listed with its index and the source's scores ("start").
 
     With `repair`, each of them that misses something another plan sees first gets a repaired copy
-    (FrontRepair: a viewpoint inserted, a few candidates scored), and a plan a copy already
-    dominates is not refined (its share is saved, not passed on): its refinement would chase a
-    point the copy's own refinement improves on. On the sphere that was the complete plan of
-    every run, a long one whose refinement took a third of the stage's rendering. A refined plan's
-    copy is made again from it; then the copies are refined best first (FrontRepair.finish)."""
+    (FrontRepair: a viewpoint inserted, a few candidates scored). One with nothing to repair that a
+    copy already dominates is not refined (its share is saved, not passed on): its refinement would
+    chase a point the copy's own refinement improves on. On the sphere that is the complete plan of
+    most runs, a long one whose refinement took up to a third of the stage's rendering. (Skipping
+    every dominated plan saved more, but then a skipped plan's copy went unrefined: sphere seed 5's
+    near-complete energy rose from 29.6 to 45.2.) A refined plan's copy is made again from it; then
+    the copies are refined best first (FrontRepair.finish)."""
     from mocpp_app.planners.refine import refine_plan
 
     obj = np.array([r.objectives for r in plans], dtype=float).reshape(-1, 2)
@@ -356,7 +358,7 @@ def refine_front(
         share = evaluations // (len(front) - k)
         if left_s() <= 0 or share < 1 or stop.cancel.is_set():
             break
-        if repair is not None and repair.dominates(plans[i]):
+        if repair is not None and i not in repair.copies and repair.dominates(plans[i]):
             evaluations -= share
             continue
         res = refine_plan(
