@@ -311,14 +311,14 @@ def test_refine_stage_replaces_front_plans_by_cheaper_ones_deterministically(sph
 
 
 def test_repair_refines_the_cheapest_copy_first_in_rounds(sphere_problem):
-    """repair_front's refinement rounds go to the cheapest repaired copy until it converges; the
+    """FrontRepair's refinement rounds go to the cheapest repaired copy until it converges; the
     copies' evaluations stay within the budget and each says how many rounds it had."""
     import threading
     import types
 
     from mocpp_app.planners.base import PlanRecord
     from mocpp_app.planners.circling import level_plans
-    from mocpp_app.planners.evolution import REPAIR_ROUND, repair_front
+    from mocpp_app.planners.evolution import REPAIR_ROUND, FrontRepair
 
     points = sphere_problem.grid.points
     levels = sorted(level_plans(sphere_problem), key=lambda ids: points[ids][:, 2].mean())
@@ -331,7 +331,8 @@ def test_repair_refines_the_cheapest_copy_first_in_rounds(sphere_problem):
     plans.append(PlanRecord(top, None, ev.coverage_score, ev.energy, ev.collisions))
     stop = types.SimpleNamespace(cancel=threading.Event())
     budget = 3 * REPAIR_ROUND
-    out, info = repair_front(sphere_problem, plans, [0, 1], {"repair_evaluations": budget}, stop, 600.0)
+    repair = FrontRepair.start(sphere_problem, plans, [0, 1], {"repair_evaluations": budget}, stop, 600.0)
+    out, info = repair.finish(plans, 600.0)
     assert len(info) == 2 and len(out) == len(plans) + 2
     assert sum(i["evaluations"] for i in info) <= budget
     cheap, dear = sorted(info, key=lambda i: i["repaired"][1])

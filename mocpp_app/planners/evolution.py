@@ -376,21 +376,6 @@ def refine_front(
     return out, info
 
 
-def repair_front(
-    problem,
-    plans: list[PlanRecord],
-    sources: Sequence[int],
-    params: dict[str, Any],
-    stop: Termination,
-    seconds: float,
-) -> tuple[list[PlanRecord], list[dict[str, Any]]]:
-    """plans with a repaired and refined copy added for each of `sources` that misses triangles some
-    plan of the run sees (FrontRepair, without refining the sources first)."""
-    started = time.monotonic()
-    repair = FrontRepair.start(problem, plans, sources, params, stop, seconds)
-    return repair.finish(plans, max(seconds - (time.monotonic() - started), 0.0))
-
-
 @dataclass
 class FrontRepair:
     """Repaired copies of front plans (planners/repair.py) and their refinement: each copy sees
@@ -502,7 +487,7 @@ class FrontRepair:
 
 @dataclass
 class RepairedCopy:
-    """A repaired copy of a front plan in repair_front, and its refinement so far (in rounds)."""
+    """A repaired copy of a front plan in FrontRepair, and its refinement so far (in rounds)."""
 
     source: int  # the index of the plan it was copied from
     repair: Any  # planners/repair.py's RepairResult
