@@ -331,7 +331,9 @@ def test_repair_refines_the_cheapest_copy_first_in_rounds(sphere_problem):
     plans.append(PlanRecord(top, None, ev.coverage_score, ev.energy, ev.collisions))
     stop = types.SimpleNamespace(cancel=threading.Event())
     budget = 3 * REPAIR_ROUND
-    repair = FrontRepair.start(sphere_problem, plans, [0, 1], {"repair_evaluations": budget}, stop, 600.0)
+    repair = FrontRepair.start(sphere_problem, plans, [0, 1], {"repair_evaluations": budget}, stop)
+    for i in repair.todo:
+        repair.make(i, plans[i], 600.0)
     out, info = repair.finish(plans, 600.0)
     assert len(info) == 2 and len(out) == len(plans) + 2
     assert sum(i["evaluations"] for i in info) <= budget
@@ -345,9 +347,9 @@ def test_repair_refines_the_cheapest_copy_first_in_rounds(sphere_problem):
 
 
 def test_a_front_plan_a_repaired_copy_dominates_is_not_refined(sphere_problem):
-    """The repair comes first: the loop just below the top, repaired, sees more than that loop and
-    the top one flown together, for less energy; the pair has nothing to repair (the run knows
-    nothing it misses), so it is not refined (its share is saved, not passed on), and the loop is."""
+    """The loop just below the top, refined and repaired, sees more than that loop and the top one
+    flown together, for less energy; the pair has nothing to repair (the run knows nothing it
+    misses), so it comes last and is not refined (its share is saved, not passed on)."""
     import threading
     import types
 

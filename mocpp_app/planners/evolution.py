@@ -328,14 +328,15 @@ def refine_front(
     refined plan has a coverage score no worse and a lower energy than its source, so it dominates
     it and takes its place; each is listed with its index and the source's scores ("start").
 
-    With `repair`, each of them that misses something another plan sees first gets a repaired copy
-    (FrontRepair: a viewpoint inserted, a few candidates scored). One with nothing to repair that a
-    copy already dominates is not refined (its share is saved, not passed on): its refinement would
-    chase a point the copy's own refinement improves on. On the sphere that is the complete plan of
-    most runs, a long one whose refinement took up to a third of the stage's rendering. (Skipping
-    every dominated plan saved more, but then a skipped plan's copy went unrefined: sphere seed 5's
-    near-complete energy rose from 29.6 to 45.2.) A refined plan's copy is made again from it; then
-    the copies are refined best first (FrontRepair.finish)."""
+    With `repair`, each of them that misses something another plan sees gets a repaired copy made
+    from it once refined (FrontRepair: a viewpoint inserted, a few candidates scored), and those
+    are refined first. One with nothing to repair comes last, and is not refined when a copy already
+    dominates it (its share is saved, not passed on): its refinement would chase a point the copy's
+    own refinement improves on. On the sphere that is the complete plan of most runs, a long one
+    whose refinement took up to a third of the stage's rendering. Then the copies are refined best
+    first (FrontRepair.finish). (Copies made before any refinement, so that every dominated plan
+    could be skipped, were tried and dropped: a skipped plan's copy kept its detours, sphere seed 5's
+    near-complete energy rose from 29.6 to 45.2, and making copies twice cost SSIV hypervolume.)"""
     from mocpp_app.planners.refine import refine_plan
 
     obj = np.array([r.objectives for r in plans], dtype=float).reshape(-1, 2)
@@ -350,15 +351,15 @@ def refine_front(
     def left_s() -> float:
         return max(seconds - (time.monotonic() - started), 0.0)
 
-    repair = (
-        FrontRepair.start(problem, plans, front, params, stop, left_s()) if params.get("repair") else None
-    )
+    repair = FrontRepair.start(problem, plans, front, params, stop) if params.get("repair") else None
+    if repair is not None:  # the plans with something to repair first, in order, then the others
+        front = [i for i in front if i in repair.todo] + [i for i in front if i not in repair.todo]
     out, info = list(plans), []
     for k, i in enumerate(front):
         share = evaluations // (len(front) - k)
         if left_s() <= 0 or share < 1 or stop.cancel.is_set():
             break
-        if repair is not None and i not in repair.copies and repair.dominates(plans[i]):
+        if repair is not None and i not in repair.todo and repair.dominates(plans[i]):
             evaluations -= share
             continue
         res = refine_plan(
@@ -368,8 +369,8 @@ def refine_front(
         if res.energy < plans[i].energy and res.coverage_score <= plans[i].coverage_score:
             out[i] = PlanRecord(res.waypoints, None, res.coverage_score, res.energy, res.collisions)
             info.append({"plan": int(i), "refined_from": int(i), **res.to_dict()})
-            if repair is not None:
-                repair.make(i, out[i], left_s())
+        if repair is not None and i in repair.todo:
+            repair.make(i, out[i], left_s())
     if repair is not None:
         out, more = repair.finish(out, left_s())
         info.extend(more)
@@ -393,6 +394,7 @@ class FrontRepair:
     problem: Any
     stop: Termination
     known: np.ndarray  # (F,) bool: what some plan of the run sees
+    todo: list[int]  # the sources that miss some of it
     budget: int  # repair evaluations left
     per_copy: int  # the insertions' cap per copy
     copies: dict[int, RepairedCopy] = field(default_factory=dict)  # by source index
@@ -405,38 +407,29 @@ class FrontRepair:
         sources: Sequence[int],
         params: dict[str, Any],
         stop: Termination,
-        seconds: float,
     ) -> FrontRepair:
-        """Copies of `sources` that miss something, made from them as they are."""
-        todo = [int(i) for i in sources if plans[i].coverage_score > 0]
+        """The repair of `sources` (indices into plans): what the run knows, who misses some of it."""
         budget = int(params.get("repair_evaluations", 0))
         known = np.zeros(len(problem.face_areas), dtype=bool)
-        if todo and budget > 0:
-            known = np.logical_or.reduce(
-                [ev.covered for ev in problem.evaluate_many([r.waypoints for r in plans])]
-            )
-        repair = cls(problem, stop, known, budget, budget // (2 * max(len(todo), 1)))
-        started = time.monotonic()
-        for i in todo:
-            repair.make(i, plans[i], seconds - (time.monotonic() - started))
-        return repair
+        todo: list[int] = []
+        if budget > 0 and any(plans[i].coverage_score > 0 for i in sources):
+            covered = [ev.covered for ev in problem.evaluate_many([r.waypoints for r in plans])]
+            known = np.logical_or.reduce(covered)
+            todo = [int(i) for i in sources if (known & ~covered[i]).any()]
+        return cls(problem, stop, known, todo, budget, budget // (2 * max(len(todo), 1)))
 
     def make(self, source: int, plan: PlanRecord, seconds: float) -> None:
-        """(Re)make the copy of plan `source` from `plan` (its current version)."""
+        """Make the copy of plan `source` from `plan` (its current version), if it sees more."""
         from mocpp_app.planners.repair import cover_missed
 
-        if plan.coverage_score <= 0 or self.budget < 1 or seconds <= 0 or self.stop.cancel.is_set():
+        if self.budget < 1 or seconds <= 0 or self.stop.cancel.is_set():
             return
         cap = min(self.per_copy, self.budget)
         rep = cover_missed(self.problem, plan.waypoints, self.known, cap, self.stop.cancel)
         self.budget -= rep.evaluations
-        old = self.copies.get(source)
-        spent = rep.evaluations + (old.insert_evaluations if old else 0)
         if rep.coverage_score < plan.coverage_score:
             record = PlanRecord(rep.waypoints, None, rep.coverage_score, rep.energy, rep.collisions)
-            self.copies[source] = RepairedCopy(source, rep, record, spent)
-        elif old is not None:
-            old.insert_evaluations = spent
+            self.copies[source] = RepairedCopy(source, rep, record)
 
     def dominates(self, plan: PlanRecord) -> bool:
         """Whether some copy is at least as good as `plan` in both objectives."""
@@ -492,7 +485,6 @@ class RepairedCopy:
     source: int  # the index of the plan it was copied from
     repair: Any  # planners/repair.py's RepairResult
     record: PlanRecord  # the copy as it is now
-    insert_evaluations: int  # candidates its viewpoint insertions scored (each time it was made)
     memory: RefineMemory = field(default_factory=RefineMemory)  # carried from round to round
     rounds: list = field(default_factory=list)  # RefineResult of each round
     converged: bool = False
@@ -506,7 +498,7 @@ class RepairedCopy:
         return {
             "start": [round(src.coverage_score, 6), round(src.energy, 6)],
             "moves": moves,
-            "evaluations": self.insert_evaluations + sum(r.evaluations for r in self.rounds),
+            "evaluations": self.repair.evaluations + sum(r.evaluations for r in self.rounds),
             "new_edges": sum(r.new_edges for r in self.rounds),
             "elapsed_s": round(sum(r.elapsed_s for r in self.rounds), 3),
             "stopped": self.rounds[-1].stopped if self.rounds else "evaluations",
