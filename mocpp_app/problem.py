@@ -11,6 +11,7 @@ unchanged. `gsd_stats` gives a plan's per-triangle best GSD and its area-weighte
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 from collections.abc import Callable, Sequence
@@ -96,6 +97,7 @@ class InspectionProblem:
         self._lock = threading.Lock()
         self._made = (engine, workers, cache_bytes)
         self._full: InspectionProblem | None = None
+        self._coarse: dict[int, InspectionProblem | None] = {}
         self.proxy_model: dict[str, Any] | None = None  # calibrate_proxy's fit (None: plain weights)
 
     # -- model parts -------------------------------------------------------------------------
@@ -193,6 +195,33 @@ class InspectionProblem:
                 full.__dict__["_ray_scene"] = self.__dict__["_ray_scene"]
             self._full = full
         return self._full
+
+    # -- a coarse screen (planners/refine.py): the same problem seen through smaller images -------
+    def coarse(self, pixels: int) -> InspectionProblem | None:
+        """This problem with camera images of about `pixels` a side (ModelSettings.coarse), or None
+        when they are that small already: about (resolution / pixels)^2 cheaper per frame, for a
+        search that scores many candidates of which most fail and wants to render only the hopeful
+        ones at full fidelity. It renders on this problem's workers (a view carries its camera, so
+        there is no second pool, and no second copy of the mesh) and shares the grid, distances and
+        proxy; it has its own edge memo (a quarter of this one's budget)."""
+        pixels = int(pixels)
+        if pixels not in self._coarse:
+            settings = self.settings.coarse(pixels)
+            view = None
+            if settings is not None:
+                for part in ("distance", "grid", "face_areas"):  # computed once, shared by the copy
+                    getattr(self, part)
+                view = copy.copy(self)
+                view.settings = settings
+                view.cache = EdgeCache(self.cache.max_bytes // 4)
+                view.visibility = _ScreenVisibility(self.visibility, settings)
+                view._lock = threading.Lock()
+                view._full, view._coarse = None, {}
+            self._coarse[pixels] = view
+        view = self._coarse[pixels]
+        if view is not None:
+            view.proxy_model = self.proxy_model  # calibrate_proxy may have run since
+        return view
 
     @cached_property
     def _proxy_pairs(self) -> tuple[np.ndarray, np.ndarray]:
@@ -451,3 +480,29 @@ class InspectionProblem:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class _ScreenVisibility:
+    """A VisibilityService's workers rendering another problem's cameras (InspectionProblem.coarse);
+    closing it leaves the service to its owner."""
+
+    def __init__(self, service: VisibilityService, settings: ModelSettings) -> None:
+        self.service = service
+        self.settings = settings
+
+    def compute(self, edges: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+        return self.service.compute(edges, self.settings)
+
+    @property
+    def engine_name(self) -> str:
+        return self.service.engine_name
+
+    @property
+    def workers(self) -> int:
+        return self.service.workers
+
+    def best_gsd(self, edges: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, str]:
+        raise MocppError("a coarse screen does not measure GSD: ask the problem it was made from")
+
+    def close(self) -> None:
+        pass

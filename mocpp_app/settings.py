@@ -297,6 +297,32 @@ class ModelSettings:
         object.__setattr__(out, "_rig", None if cameras is None else tuple(cameras))
         return out
 
+    def coarse(self, pixels: int) -> ModelSettings | None:
+        """These settings with every camera's image shrunk by one whole factor f, to about `pixels`
+        on its smaller side, and the GSD limit times f (a pixel f times larger: the same ground counts):
+        what a cheap screen renders, at 1/f^2 of the pixels. None when no camera image is at least
+        twice `pixels` on both sides."""
+        f = min(min(c.size) for c in self.cameras()) // max(int(pixels), 1)
+        if f < 2:
+            return None
+
+        def shrunk(n: int) -> int:
+            return max(1, int(n) // f)
+
+        rig = None
+        if self._rig is not None:
+            rig = tuple(
+                dataclasses.replace(c, resolution=shrunk(c.resolution), resolution_y=shrunk(c.resolution_y))
+                for c in self._rig
+            )
+        gsd_high = type(self).__dataclass_fields__["max_gsd_mm"].metadata["high"]
+        out = dataclasses.replace(
+            self,
+            resolution=max(16, shrunk(self.resolution)),
+            max_gsd_mm=min(self.max_gsd_mm * f, gsd_high),
+        )
+        return out.with_rig(rig)
+
     @property
     def camera_far(self) -> float:
         """The farthest any camera sees (m): the rig's largest far plane (--cameras), else `far`. What

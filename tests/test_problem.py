@@ -153,3 +153,25 @@ def test_energy_rounds_as_the_recorded_experiments_did():
     got = path_energies(pts, 0.1, 1.0)
     assert np.array_equal(got, expected)
     assert all(path_energy(p, 0.1, 1.0) == e for p, e in zip(pts[:20], expected[:20]))
+
+
+def test_a_coarse_copy_renders_smaller_images_on_the_same_workers(sphere):
+    """InspectionProblem.coarse: the same model through smaller images, no second engine, its own
+    memo; its renders are counted apart and its scores are close to the full ones."""
+    from mocpp_app.planners.circling import level_plans
+    from mocpp_app.problem import InspectionProblem
+    from mocpp_app.settings import ModelSettings
+
+    with InspectionProblem(sphere, ModelSettings(resolution=256), engine="raster") as p:
+        coarse = p.coarse(64)
+        assert coarse is p.coarse(64) and p.coarse(200) is None  # 256 // 200 < 2: nothing to gain
+        assert coarse.settings.resolution == 64 and coarse.visibility.service is p.visibility
+        assert coarse.grid is p.grid and coarse.cache is not p.cache
+        plan = p.grid.points[level_plans(p)[2]]
+        full = p.evaluate(plan)
+        frames = p.visibility.frames_rendered
+        rough = coarse.evaluate(plan)
+        assert p.visibility.frames_rendered == frames and p.visibility.screen_frames > 0
+        assert p.visibility.screen_edges == len(plan) - 1
+        assert rough.energy == full.energy and rough.collisions == full.collisions
+        assert full.covered_area > 0 and abs(rough.coverage_score - full.coverage_score) < 0.03

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mocpp_app.coverage.engine import make_engine
-from mocpp_app.coverage.views import edge_views
+from mocpp_app.coverage.views import counts, edge_views
 from mocpp_app.errors import MocppError
 from mocpp_app.geometry.raycast import RayScene
 from mocpp_app.geometry.structure import load_structure
@@ -334,3 +334,23 @@ def test_a_rigs_far_plane_sets_the_grids_far_filter(tmp_path, sphere):
     assert with_rig == far4 < far10
     keep_far = "--no-drop-far-points"
     assert count("--cameras", str(path), keep_far) == count("--far", "4", keep_far)
+
+
+def test_coarse_settings_shrink_every_camera_by_one_factor_and_keep_the_gsd_rule():
+    """ModelSettings.coarse: images about `pixels` on their smaller side, every camera by the same
+    whole factor, the GSD limit scaled so that the same hits count (pixel angle times the factor)."""
+    s = ModelSettings(max_gsd_mm=8.0, max_incidence_deg=60.0)
+    c = s.coarse(256)
+    assert [cam.size for cam in c.cameras()] == [(256, 256), (256, 256)]
+    assert c.max_gsd_mm == 32.0 and c.max_incidence_deg == 60.0 and c.far == s.far
+    wide = CameraSpec("wide", -30.0, fov_deg=70.0, resolution=4000, resolution_y=3000)
+    rig = (wide, CameraSpec("down", -90.0))
+    cr = s.with_rig(rig).coarse(256)
+    assert [cam.size for cam in cr.cameras()] == [(1000, 750), (256, 256)]  # factor 1024 // 256 = 4
+    assert cr.cameras()[0].fov_v_deg == pytest.approx(rig[0].fov_v_deg)
+    rng = np.random.default_rng(1)
+    dist, cos = rng.uniform(0.5, 10.0, 5000), rng.uniform(0.05, 1.0, 5000)
+    for full, small in zip(s.with_rig(rig).cameras(), cr.cameras()):
+        assert (counts(full, s.limits, dist, cos) == counts(small, cr.limits, dist, cos)).all()
+    assert ModelSettings(resolution=500).coarse(256) is None
+    assert ModelSettings(max_gsd_mm=9e4).coarse(64).max_gsd_mm == 1e5  # at most the setting's bound

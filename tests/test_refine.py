@@ -268,3 +268,30 @@ def test_a_continued_refinement_does_not_score_again_what_failed(sphere_problem,
     _, continued = run(first.waypoints, memory)
     _, fresh = run(first.waypoints, None)
     assert len(a & continued) < len(a & fresh)
+
+
+def test_the_coarse_screen_renders_fewer_edges_and_every_accepted_move_is_scored_in_full(sphere):
+    """A refinement screened through 64 px images of a 256 px problem: it turns candidates down
+    without rendering them at 256 px, yet its result is what the 256 px engine says of it (no worse
+    coverage, cheaper), as a refinement without the screen."""
+    from mocpp_app.problem import InspectionProblem
+    from mocpp_app.settings import ModelSettings
+
+    def problem():
+        return InspectionProblem(sphere, ModelSettings(resolution=256), engine="raster")
+
+    with problem() as p:
+        levels = level_plans(p)
+        plan = p.grid.points[np.concatenate([levels[len(levels) // 2], levels[len(levels) // 2 + 1]])]
+        plain = rf.refine_plan(p, plan, max_seconds=None, max_evaluations=48, screen_pixels=None)
+        assert plain.screened == 0
+    with problem() as p:
+        res = rf.refine_plan(p, plan, max_seconds=None, max_evaluations=48, screen_pixels=64)
+        assert p.visibility.screen_frames > 0
+    assert res.screened > 0 and res.evaluations == plain.evaluations == 48
+    assert res.new_edges < plain.new_edges  # renders at 256 px
+    assert res.energy < res.start_energy - 0.5 and res.coverage_score <= res.start_coverage_score
+    with problem() as fresh:
+        again = fresh.evaluate(res.waypoints)
+    assert (again.coverage_score, again.energy) == pytest.approx((res.coverage_score, res.energy), abs=1e-9)
+    assert res.to_dict()["screened"] == res.screened

@@ -160,6 +160,13 @@ def run(args) -> int:
             f"refined_plans {len(refined)} refine_s {sum(r['elapsed_s'] for r in refined):.1f}"
             f" refine_evaluations {sum(r['evaluations'] for r in refined)}"
             f" refine_new_edges {sum(r['new_edges'] for r in refined)}"
+            f" refine_screened {sum(r.get('screened', 0) for r in refined)}"
+        )
+        v = problem.visibility
+        per_frame = 1000 * v.screen_seconds / max(v.screen_frames, 1)
+        lines.append(
+            f"screen_frames_rendered {v.screen_frames} ({per_frame:.2f} ms/frame, {v.screen_seconds:.1f} s:"
+            " the refinement's coarse screen, not in the figures above)"
         )
     if beside is not None:
         pub_wall, pub_best = min(b[0] for b in beside), beside[0][2]

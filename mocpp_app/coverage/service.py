@@ -266,6 +266,9 @@ class VisibilityService:
         self.edges_computed = 0
         self.frames_rendered = 0
         self.seconds = 0.0
+        self.screen_edges = self.screen_frames = 0  # compute(..., settings): a screen's renders
+        self.screen_seconds = 0.0
+        self._count_lock = threading.Lock()
         self.worker_restarts = 0
         self.restart_reasons: list[str] = []
         _LIVE.add(self)
@@ -276,15 +279,31 @@ class VisibilityService:
             self._local = make_engine(self.engine_name, *self._mesh)
         return self._local
 
-    def compute(self, edges: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
-        """Visible set of each edge: the union over its snapshots of both cameras."""
-        out = self.visible_sets(self.edge_groups(edges))
-        self.edges_computed += len(edges)
+    def compute(
+        self, edges: list[tuple[np.ndarray, np.ndarray]], settings: ModelSettings | None = None
+    ) -> list[np.ndarray]:
+        """Visible set of each edge: the union over its snapshots of every camera. With `settings`
+        (e.g. a coarse screen's, ModelSettings.coarse) the same workers render those cameras instead
+        (a view carries its camera); that work is counted apart, in `screen_*`."""
+        t0 = time.perf_counter()
+        out, frames = self._visible_sets(self.edge_groups(edges, settings))
+        seconds = time.perf_counter() - t0
+        with self._count_lock:
+            if settings is None:
+                self.edges_computed += len(edges)
+                self.frames_rendered += frames
+                self.seconds += seconds
+            else:
+                self.screen_edges += len(edges)
+                self.screen_frames += frames
+                self.screen_seconds += seconds
         return out
 
-    def edge_groups(self, edges: list[tuple[np.ndarray, np.ndarray]]) -> list[ViewGroup]:
+    def edge_groups(
+        self, edges: list[tuple[np.ndarray, np.ndarray]], settings: ModelSettings | None = None
+    ) -> list[ViewGroup]:
         """Every edge's views: all cameras at all snapshots, with the model's quality limits."""
-        s = self.settings
+        s = settings or self.settings
         return [edge_views(a, b, s.cameras(), self.centre, s.snapshot_spacing, s.limits) for a, b in edges]
 
     def best_gsd(self, edges: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, str]:
@@ -302,8 +321,16 @@ class VisibilityService:
     def visible_sets(self, groups: list[ViewGroup]) -> list[np.ndarray]:
         """Visible set of each group of views, spread over the worker processes."""
         t0 = time.perf_counter()
+        out, frames = self._visible_sets(groups)
+        with self._count_lock:
+            self.frames_rendered += frames
+            self.seconds += time.perf_counter() - t0
+        return out
+
+    def _visible_sets(self, groups: list[ViewGroup]) -> tuple[list[np.ndarray], int]:
+        """visible_sets' answer, and how many frames it rendered (counted by the caller)."""
         if not groups:
-            return []
+            return [], 0
         if self.workers == 1:
             out, frames = _render(self.engine, groups)
         else:
@@ -323,9 +350,7 @@ class VisibilityService:
                 p[0] if len(p) == 1 else np.unique(np.concatenate(p)).astype(np.uint32) if p else _EMPTY
                 for p in parts
             ]
-        self.frames_rendered += frames
-        self.seconds += time.perf_counter() - t0
-        return out
+        return out, frames
 
     # -- the pool --------------------------------------------------------------------------------
     def _get_pool(self) -> tuple[ProcessPoolExecutor, bool]:

@@ -499,6 +499,7 @@ class RepairedCopy:
             "start": [round(src.coverage_score, 6), round(src.energy, 6)],
             "moves": moves,
             "evaluations": self.repair.evaluations + sum(r.evaluations for r in self.rounds),
+            "screened": sum(r.screened for r in self.rounds),
             "new_edges": sum(r.new_edges for r in self.rounds),
             "elapsed_s": round(sum(r.elapsed_s for r in self.rounds), 3),
             "stopped": self.rounds[-1].stopped if self.rounds else "evaluations",

@@ -49,6 +49,8 @@ POSITION_DECIMALS = 4  # new waypoints are rounded as run files write them (0.1 
 ENERGY_TOL = 1e-9
 SCORE_TOL = 1e-12
 CHUNK_ELEMENTS = 2_000_000  # (paths x waypoints) priced per path_energies call
+SCREEN_PIXELS = 256  # the coarse screen's image side (InspectionProblem.coarse)
+SCREEN_TOL = 1e-3  # coverage score a screened candidate may lose beyond the slack and still be scored
 
 Stretch = tuple[int, int, np.ndarray]  # cur[lo:hi] replaced by points
 
@@ -77,7 +79,8 @@ class RefineResult:
     start_coverage_score: float
     start_energy: float
     moves: dict[str, int] = field(default_factory=dict)  # accepted moves per kind
-    evaluations: int = 0  # candidate plans scored by the coverage engine
+    evaluations: int = 0  # candidate plans scored (by the coarse screen or the coverage engine)
+    screened: int = 0  # of them, those the coarse screen turned down (not rendered at full fidelity)
     new_edges: int = 0  # edges not in the memo (computed, or found colliding)
     elapsed_s: float = 0.0
     stopped: str = "converged"  # converged | seconds | evaluations | cancelled
@@ -91,6 +94,7 @@ class RefineResult:
             "start": [round(self.start_coverage_score, 6), round(self.start_energy, 6)],
             "moves": dict(self.moves),
             "evaluations": self.evaluations,
+            "screened": self.screened,
             "new_edges": self.new_edges,
             "elapsed_s": round(self.elapsed_s, 3),
             "stopped": self.stopped,
@@ -362,6 +366,7 @@ def refine_plan(
     min_edge: float = 0.5,
     kinds: tuple[str, ...] = MOVE_KINDS,
     memory: RefineMemory | None = None,
+    screen_pixels: int | None = SCREEN_PIXELS,
 ) -> RefineResult:
     """Refine one plan (grid IDs or (N, 3) positions) on `problem`; see the module docstring.
 
@@ -372,7 +377,16 @@ def refine_plan(
     together); every one that passes is combined greedily (each combination re-scored). No new edge
     is shorter than `min_edge` metres (or than the plan's own shortest edge, if shorter); `kinds`
     picks the moves tried (MOVE_KINDS). A `memory` given to successive calls, each on the previous
-    one's result, makes them continue one search instead of restarting it (RefineMemory)."""
+    one's result, makes them continue one search instead of restarting it (RefineMemory).
+
+    With `screen_pixels` (None: off) and cameras at least twice that size, each batch is first scored
+    through images of about that side (InspectionProblem.coarse; the default SCREEN_PIXELS is 1/16 of
+    the reference pixels), and only the
+    candidates whose coarse coverage score is within the slack (plus SCREEN_TOL) of the current
+    plan's coarse score are scored at full fidelity; the others count as evaluated and failed. Every
+    accepted move is still scored at the problem's fidelity. On the final stages of five default
+    sphere runs, 40-58 % of the candidates failed at full fidelity and the screen (SCREEN_TOL 1e-3)
+    turned down all but 1 in 400 of them while passing all but 1 in 200 good ones."""
     unknown = set(kinds) - set(MOVE_KINDS)
     if unknown or not kinds:
         raise MocppError(f"refine: moves must be some of {', '.join(MOVE_KINDS)}, got {', '.join(kinds)}")
@@ -395,7 +409,9 @@ def refine_plan(
         memory.cap = first.coverage_score + SCORE_TOL
     cap = memory.cap
     moves = dict.fromkeys(MOVE_KINDS, 0)
-    evaluations, accepted = 0, 0
+    evaluations, accepted, screened = 0, 0, 0
+    coarse = problem.coarse(screen_pixels) if screen_pixels else None
+    coarse_cur = None  # the current plan's coarse score (found when first needed)
     failed = memory.failed
     stopped = "converged"
     local = tuple(k for k in kinds if k in LOCAL_KINDS)
@@ -465,6 +481,22 @@ def refine_plan(
         pending[:] = rest
         return taken
 
+    def hopeful(chunk: list[_Candidate]) -> list[_Candidate]:
+        """The candidates the coarse screen lets through; the others are marked failed."""
+        nonlocal coarse_cur, screened
+        if coarse_cur is None:
+            coarse_cur = coarse.evaluate(cur).coverage_score
+        bound = coarse_cur + max(0.0, cap - cur_ev.coverage_score) + SCREEN_TOL
+        rough = coarse.evaluate_many([c.points for c in chunk])
+        out = []
+        for c, ev in zip(chunk, rough):
+            if ev.coverage_score <= bound and ev.collisions <= cur_ev.collisions:
+                out.append(c)
+            else:
+                failed.add(c.sig)
+        screened += len(chunk) - len(out)
+        return out
+
     while True:
         why = limit()
         if why:
@@ -480,8 +512,10 @@ def refine_plan(
                 chunk = chunk_of(pending)
                 if max_evaluations is not None:
                     chunk = chunk[: max(1, max_evaluations - evaluations)]
-                evs = problem.evaluate_many([c.points for c in chunk])
                 evaluations += len(chunk)
+                if coarse is not None:
+                    chunk = hopeful(chunk)
+                evs = problem.evaluate_many([c.points for c in chunk]) if chunk else []
                 for c, ev in zip(chunk, evs):
                     if good(ev):
                         passed.append((c.kind, c.stretch, ev))
@@ -513,7 +547,7 @@ def refine_plan(
             if good(both_ev) and both_ev.energy < ev.energy - ENERGY_TOL:
                 chosen.append((kind2, stretch2))
                 new_path, ev = both, both_ev
-        cur, cur_ev = new_path, ev
+        cur, cur_ev, coarse_cur = new_path, ev, None
         memory.since_clear += 1
         for kind, _ in chosen:
             moves[kind] += 1
@@ -540,6 +574,7 @@ def refine_plan(
         start_energy=first.energy,
         moves={k: v for k, v in moves.items() if v},
         evaluations=evaluations,
+        screened=screened,
         new_edges=problem.cache.misses - misses0,
         elapsed_s=time.monotonic() - started,
         stopped=stopped,
