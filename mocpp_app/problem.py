@@ -217,6 +217,7 @@ class InspectionProblem:
                 view.visibility = _ScreenVisibility(self.visibility, settings)
                 view._lock = threading.Lock()
                 view._full, view._coarse = None, {}
+                view.screen_trial = {}  # what a screen's user (planners/refine.py) learnt of it here
             self._coarse[pixels] = view
         view = self._coarse[pixels]
         if view is not None:
@@ -496,6 +497,11 @@ class _ScreenVisibility:
     @property
     def engine_name(self) -> str:
         return self.service.engine_name
+
+    @property
+    def frames(self) -> int:
+        """Frames rendered for screens so far (the service's `screen_frames`)."""
+        return self.service.screen_frames
 
     @property
     def workers(self) -> int:

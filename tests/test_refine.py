@@ -270,12 +270,15 @@ def test_a_continued_refinement_does_not_score_again_what_failed(sphere_problem,
     assert len(a & continued) < len(a & fresh)
 
 
-def test_the_coarse_screen_renders_fewer_edges_and_every_accepted_move_is_scored_in_full(sphere):
-    """A refinement screened through 64 px images of a 256 px problem: it turns candidates down
-    without rendering them at 256 px, yet its result is what the 256 px engine says of it (no worse
-    coverage, cheaper), as a refinement without the screen."""
+def test_the_coarse_screen_renders_fewer_edges_and_every_accepted_move_is_scored_in_full(sphere, monkeypatch):
+    """A refinement screened through 64 px images of a 256 px problem: once its trial is passed it
+    turns candidates down without rendering them at 256 px, yet its result is what the 256 px engine
+    says of it (no worse coverage, cheaper), as a refinement without the screen."""
     from mocpp_app.problem import InspectionProblem
     from mocpp_app.settings import ModelSettings
+
+    monkeypatch.setattr(rf, "SCREEN_TRIAL", 6)  # a short trial, so that this short search uses it ...
+    monkeypatch.setattr(rf, "SCREEN_MIN_GAIN", 0.0)  # ... though the trial's first coarse path dominates
 
     def problem():
         return InspectionProblem(sphere, ModelSettings(resolution=256), engine="raster")
@@ -288,6 +291,9 @@ def test_the_coarse_screen_renders_fewer_edges_and_every_accepted_move_is_scored
     with problem() as p:
         res = rf.refine_plan(p, plan, max_seconds=None, max_evaluations=48, screen_pixels=64)
         assert p.visibility.screen_frames > 0
+        trial = p.coarse(64).screen_trial
+        assert len(trial["verdicts"]) == 6 and rf.CoarseScreen(p, p.coarse(64)).trusted
+        assert trial["spent"] > 0 and trial["saved"] > 0
     assert res.screened > 0 and res.evaluations == plain.evaluations == 48
     assert res.new_edges < plain.new_edges  # renders at 256 px
     assert res.energy < res.start_energy - 0.5 and res.coverage_score <= res.start_coverage_score
@@ -295,3 +301,33 @@ def test_the_coarse_screen_renders_fewer_edges_and_every_accepted_move_is_scored
         again = fresh.evaluate(res.waypoints)
     assert (again.coverage_score, again.energy) == pytest.approx((res.coverage_score, res.energy), abs=1e-9)
     assert res.to_dict()["screened"] == res.screened
+
+
+def test_the_coarse_screen_is_applied_only_after_a_trial_it_passes():
+    """CoarseScreen.trusted: on trial until SCREEN_TRIAL verdicts; then applied only if it turned down
+    no good candidate and would have saved SCREEN_MIN_GAIN times the render time it cost (the full
+    frames it saves at the problem's measured time per frame); decided once."""
+    from types import SimpleNamespace
+
+    problem = SimpleNamespace(visibility=SimpleNamespace(seconds=10.0, frames_rendered=1000))  # 10 ms
+    n = rf.SCREEN_TRIAL
+    enough = int(np.ceil(rf.SCREEN_MIN_GAIN * 100)) + 1  # frames saved, against 1 s spent
+    good = [(True, False)] * 10 + [(False, True)] * (n - 10)
+    cases = [
+        ([(True, False)] * (n - 1), enough, None),  # still on trial
+        (good, enough, True),
+        (good, enough - 2, False),  # saves too little
+        ([(True, True)] + [(True, False)] * (n - 1), enough, False),  # turned a good one down
+    ]
+    for verdicts, saved, expected in cases:
+        coarse = SimpleNamespace(screen_trial={"verdicts": list(verdicts), "saved": saved, "spent_s": 1.0})
+        screen = rf.CoarseScreen(problem, coarse)
+        assert screen.trusted is expected
+        problem.visibility.seconds = 1e-6  # full frames now nearly free: the verdict taken stands
+        assert screen.trusted is expected
+        problem.visibility.seconds = 10.0
+    coarse = SimpleNamespace(screen_trial={})
+    screen = rf.CoarseScreen(problem, coarse)
+    for _ in range(n + 5):
+        screen.record(True, False)
+    assert len(coarse.screen_trial["verdicts"]) == n  # the trial's verdicts only

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocpp_app.coverage.cache import edge_key
+from mocpp_app.coverage.views import snapshot_positions
 from mocpp_app.energy import edge_lengths, edge_vectors, energies_of_edges, path_energy, turn_cosines_of
 from mocpp_app.errors import MocppError
 
@@ -51,6 +52,8 @@ SCORE_TOL = 1e-12
 CHUNK_ELEMENTS = 2_000_000  # (paths x waypoints) priced per path_energies call
 SCREEN_PIXELS = 256  # the coarse screen's image side (InspectionProblem.coarse)
 SCREEN_TOL = 1e-3  # coverage score a screened candidate may lose beyond the slack and still be scored
+SCREEN_TRIAL = 48  # doubtful candidates scored both ways before the screen is applied on a problem
+SCREEN_MIN_GAIN = 1.2  # render time it must save per render time it costs (in the trial) to be applied
 
 Stretch = tuple[int, int, np.ndarray]  # cur[lo:hi] replaced by points
 
@@ -345,6 +348,93 @@ LOCAL_KINDS = (
 REORDER_KINDS = ("two_opt", "or_opt")  # many candidates: priced only when the local moves find nothing
 
 
+class CoarseScreen:
+    """The coarse screen of one problem (InspectionProblem.coarse) and whether it earns its use there.
+
+    A candidate whose removed edges see something the rest of the path does not (lost > 0) is
+    doubtful; the screen turns one down when its coarse coverage score is worse than the current
+    plan's coarse score by more than the slack plus SCREEN_TOL. Its first SCREEN_TRIAL doubtful
+    candidates on a problem are scored both ways, its verdict not applied, counting the coarse frames
+    it rendered and the full-fidelity frames of the new edges of those it would have turned down;
+    it is applied from then on only if it turned down no good candidate and would have saved
+    SCREEN_MIN_GAIN times the render time it cost, at the frame times measured on this problem (a
+    coarse frame costs a fifth of a full one on the bundled sphere's 960 triangles, a third on the
+    SSIV's 25 584: with many triangles the pixels are not what costs). So whether it is used depends
+    on the host's timing; what it changes is only which candidates a false rejection drops (none in
+    the trials below), and every accepted move is scored at full fidelity. Replayed on five default
+    runs each: on the sphere (1.6 m triangles) it turned down 70-85 % of the doubtful candidates and
+    no good one, and cut the full-fidelity frames by 42 %; on the SSIV (4 cm triangles, thin parts
+    that 256 px images misjudge) it turned down 21-32 %, mostly candidates with few new frames, and
+    cost 2-5 s more than it saved. The trial is kept on the coarse problem (`screen_trial`), so
+    every refinement on the problem shares it, and its verdict is taken once."""
+
+    def __init__(self, problem, coarse) -> None:
+        self.problem = problem
+        self.coarse = coarse
+        self.trial: dict = coarse.screen_trial  # verdicts [(turned down, good)], saved, spent frames
+        self.trial.setdefault("verdicts", [])
+        self.trial.setdefault("saved", 0)
+        self.trial.setdefault("spent", 0)
+        self.trial.setdefault("spent_s", 0.0)
+        self._cur: tuple[bytes, float] | None = None  # the current plan's coarse score
+
+    @property
+    def trusted(self) -> bool | None:
+        """None while on trial, then whether the screen is applied on this problem."""
+        verdicts = self.trial["verdicts"]
+        if len(verdicts) < SCREEN_TRIAL:
+            return None
+        if "trusted" not in self.trial:  # decided once, at the trial's end
+            service = self.problem.visibility
+            full_s = service.seconds / max(service.frames_rendered, 1)  # per full-fidelity frame
+            saved_s = self.trial["saved"] * full_s
+            wrong = sum(down and ok for down, ok in verdicts)
+            self.trial["trusted"] = wrong == 0 and saved_s >= SCREEN_MIN_GAIN * self.trial["spent_s"]
+        return self.trial["trusted"]
+
+    def _new_frames(self, points: np.ndarray) -> int:
+        """Full-fidelity frames the path's edges not yet in the memo would render."""
+        s = self.problem.settings
+        cams = len(s.cameras())
+        return sum(
+            cams * len(snapshot_positions(p, q, s.snapshot_spacing))
+            for p, q in zip(points[:-1], points[1:])
+            if edge_key(p, q) not in self.problem.cache
+        )
+
+    def split(
+        self, chunk: list[_Candidate], cur: np.ndarray, collisions: int, slack: float
+    ) -> tuple[list[_Candidate], dict[int, bool], list[_Candidate]]:
+        """(candidates to score in full, the trial's coarse verdicts among them by id: True turned
+        down, candidates turned down)."""
+        trusted = self.trusted
+        doubtful = [c for c in chunk if c.lost > 0]
+        if trusted is False or not doubtful:
+            return chunk, {}, []
+        frames0, t0 = self.coarse.visibility.frames, time.perf_counter()
+        key = cur.tobytes()
+        if self._cur is None or self._cur[0] != key:
+            self._cur = (key, self.coarse.evaluate(cur).coverage_score)
+        bound = self._cur[1] + slack + SCREEN_TOL
+        rough = self.coarse.evaluate_many([c.points for c in doubtful])
+        down = {
+            id(c): ev.coverage_score > bound or ev.collisions > collisions for c, ev in zip(doubtful, rough)
+        }
+        if trusted is None:  # on trial: everything scored in full, the verdicts compared
+            room = SCREEN_TRIAL - len(self.trial["verdicts"])
+            judged = doubtful[:room]
+            self.trial["spent"] += self.coarse.visibility.frames - frames0
+            self.trial["spent_s"] += time.perf_counter() - t0
+            self.trial["saved"] += sum(self._new_frames(c.points) for c in judged if down[id(c)])
+            return chunk, {id(c): down[id(c)] for c in judged}, []
+        out = [c for c in chunk if down.get(id(c), False)]
+        return [c for c in chunk if not down.get(id(c), False)], {}, out
+
+    def record(self, turned_down: bool, good: bool) -> None:
+        if len(self.trial["verdicts"]) < SCREEN_TRIAL:
+            self.trial["verdicts"].append((bool(turned_down), bool(good)))
+
+
 @dataclass
 class _Candidate:
     kind: str
@@ -379,14 +469,12 @@ def refine_plan(
     picks the moves tried (MOVE_KINDS). A `memory` given to successive calls, each on the previous
     one's result, makes them continue one search instead of restarting it (RefineMemory).
 
-    With `screen_pixels` (None: off) and cameras at least twice that size, each batch is first scored
-    through images of about that side (InspectionProblem.coarse; the default SCREEN_PIXELS is 1/16 of
-    the reference pixels), and only the
-    candidates whose coarse coverage score is within the slack (plus SCREEN_TOL) of the current
-    plan's coarse score are scored at full fidelity; the others count as evaluated and failed. Every
-    accepted move is still scored at the problem's fidelity. On the final stages of five default
-    sphere runs, 40-58 % of the candidates failed at full fidelity and the screen (SCREEN_TOL 1e-3)
-    turned down all but 1 in 400 of them while passing all but 1 in 200 good ones."""
+    With `screen_pixels` (None: off) and cameras at least twice that size, doubtful candidates are
+    first scored through images of about that side (InspectionProblem.coarse; the default
+    SCREEN_PIXELS is 1/16 of the reference pixels), and once that screen has proved itself on the
+    problem (CoarseScreen) only those it lets through are rendered at full fidelity; the others
+    count as evaluated and failed. Every accepted move is scored at the problem's fidelity. On the
+    final stages of five default sphere runs the screen cut the full-fidelity frames by 42 %."""
     unknown = set(kinds) - set(MOVE_KINDS)
     if unknown or not kinds:
         raise MocppError(f"refine: moves must be some of {', '.join(MOVE_KINDS)}, got {', '.join(kinds)}")
@@ -411,7 +499,7 @@ def refine_plan(
     moves = dict.fromkeys(MOVE_KINDS, 0)
     evaluations, accepted, screened = 0, 0, 0
     coarse = problem.coarse(screen_pixels) if screen_pixels else None
-    coarse_cur = None  # the current plan's coarse score (found when first needed)
+    screen = CoarseScreen(problem, coarse) if coarse is not None else None
     failed = memory.failed
     stopped = "converged"
     local = tuple(k for k in kinds if k in LOCAL_KINDS)
@@ -481,22 +569,6 @@ def refine_plan(
         pending[:] = rest
         return taken
 
-    def hopeful(chunk: list[_Candidate]) -> list[_Candidate]:
-        """The candidates the coarse screen lets through; the others are marked failed."""
-        nonlocal coarse_cur, screened
-        if coarse_cur is None:
-            coarse_cur = coarse.evaluate(cur).coverage_score
-        bound = coarse_cur + max(0.0, cap - cur_ev.coverage_score) + SCREEN_TOL
-        rough = coarse.evaluate_many([c.points for c in chunk])
-        out = []
-        for c, ev in zip(chunk, rough):
-            if ev.coverage_score <= bound and ev.collisions <= cur_ev.collisions:
-                out.append(c)
-            else:
-                failed.add(c.sig)
-        screened += len(chunk) - len(out)
-        return out
-
     while True:
         why = limit()
         if why:
@@ -513,10 +585,16 @@ def refine_plan(
                 if max_evaluations is not None:
                     chunk = chunk[: max(1, max_evaluations - evaluations)]
                 evaluations += len(chunk)
-                if coarse is not None:
-                    chunk = hopeful(chunk)
+                trial: dict[int, bool] = {}
+                if screen is not None:
+                    slack = max(0.0, cap - cur_ev.coverage_score)
+                    chunk, trial, out = screen.split(chunk, cur, cur_ev.collisions, slack)
+                    failed.update(c.sig for c in out)
+                    screened += len(out)
                 evs = problem.evaluate_many([c.points for c in chunk]) if chunk else []
                 for c, ev in zip(chunk, evs):
+                    if id(c) in trial:
+                        screen.record(trial[id(c)], good(ev))
                     if good(ev):
                         passed.append((c.kind, c.stretch, ev))
                     else:
@@ -547,7 +625,7 @@ def refine_plan(
             if good(both_ev) and both_ev.energy < ev.energy - ENERGY_TOL:
                 chosen.append((kind2, stretch2))
                 new_path, ev = both, both_ev
-        cur, cur_ev, coarse_cur = new_path, ev, None
+        cur, cur_ev = new_path, ev
         memory.since_clear += 1
         for kind, _ in chosen:
             moves[kind] += 1
