@@ -218,7 +218,8 @@ class InspectionProblem:
                 view._lock = threading.Lock()
                 view._full, view._coarse = None, {}
                 view.screen_trial = {}  # what a screen's user (planners/refine.py) learnt of it here
-            self._coarse[pixels] = view
+            with self._lock:  # two threads asking at once share the first one made
+                self._coarse.setdefault(pixels, view)
         view = self._coarse[pixels]
         if view is not None:
             view.proxy_model = self.proxy_model  # calibrate_proxy may have run since
