@@ -17,10 +17,14 @@ stretches apart are scored per call by the real coverage engine at the problem's
 (`InspectionProblem.evaluate_many`: new edges render in one batch, known ones come from the memo),
 and every one that is cheaper, has no more collisions
 (a new edge inside the safety buffer collides) and a coverage score no worse than the starting plan's
-is combined greedily into the step's move (each combination re-scored; its edges are all known). The
-search stops at a local optimum, on `max_seconds`, on `max_evaluations` or when `cancel` is set. No
+is combined greedily into the step's move (each combination re-scored; its edges are all known).
+Where it has proved worth it on the problem, a coarse screen (CoarseScreen: 256 px images on the
+same workers) first turns down the candidates that would lose coverage, unrendered at full fidelity.
+The search stops at a local optimum, on `max_seconds`, on `max_evaluations` or when `cancel` is set. No
 randomness: the same plan and problem give the same result for the same evaluation budget (a time
-limit cuts the search where the machine got to).
+limit cuts the search where the machine got to, and the screen's trial weighs measured frame times,
+so whether a host uses it can differ, which changes a result only where it turns a good candidate
+down).
 """
 
 from __future__ import annotations
