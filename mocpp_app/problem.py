@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from mocpp_app.coverage.cache import EdgeCache, EdgeRecord, edge_key
+from mocpp_app.coverage.cache import EdgeCache, EdgeRecord, edge_keys
 from mocpp_app.coverage.service import VisibilityService
 from mocpp_app.energy import path_energy
 from mocpp_app.errors import MocppError
@@ -362,7 +362,7 @@ class InspectionProblem:
     # -- edges -----------------------------------------------------------------------------------
     def edge_records(self, a: np.ndarray, b: np.ndarray) -> list[EdgeRecord]:
         """Records of edges a[i]-b[i], computing (in one batch) only those not cached yet."""
-        keys = [edge_key(p, q) for p, q in zip(a, b)]
+        keys = edge_keys(a, b)
         records: dict = {}
         missing: dict = {}
         for k, p, q in zip(keys, a, b):

@@ -175,3 +175,19 @@ def test_a_coarse_copy_renders_smaller_images_on_the_same_workers(sphere):
         assert p.visibility.screen_edges == len(plan) - 1
         assert rough.energy == full.energy and rough.collisions == full.collisions
         assert full.covered_area > 0 and abs(rough.coverage_score - full.coverage_score) < 0.03
+
+
+def test_edge_keys_are_the_same_both_ways_and_round_to_a_micrometre():
+    from mocpp_app.coverage.cache import edge_keys
+
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(200, 3)) * 10, rng.normal(size=(200, 3)) * 10
+    b[:50, 0] = a[:50, 0]  # ties on the first coordinate: the second decides
+    b[50:60] = a[50:60]  # zero-length
+    keys = edge_keys(a, b)
+    assert keys == edge_keys(b, a)
+    for (p, q), k in zip(zip(a, b), keys):
+        lo, hi = sorted([tuple(np.round(p, 6)), tuple(np.round(q, 6))])
+        assert k == (*lo, *hi)
+    assert edge_keys(np.array([[-0.0, 1, 2]]), np.array([[0.0, 1, 2]])) == [(0.0, 1.0, 2.0) * 2]
+    assert edge_keys(np.zeros((0, 3)), np.zeros((0, 3))) == []

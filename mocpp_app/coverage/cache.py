@@ -11,11 +11,17 @@ import numpy as np
 EdgeKey = tuple[float, float, float, float, float, float]
 
 
-def edge_key(a: np.ndarray, b: np.ndarray) -> EdgeKey:
-    """The same key for (a, b) and (b, a); positions rounded to a micrometre."""
-    pa = tuple(round(float(x), 6) for x in a)
-    pb = tuple(round(float(x), 6) for x in b)
-    return (*min(pa, pb), *max(pa, pb))  # type: ignore[return-value]
+def edge_keys(a: np.ndarray, b: np.ndarray) -> list[EdgeKey]:
+    """The key of each edge a[i]-b[i], the same for b[i]-a[i]: its ends rounded to a micrometre,
+    the lexicographically smaller first (one vectorised pass: a plan's edges are keyed per score)."""
+    pa = np.round(np.asarray(a, dtype=np.float64).reshape(-1, 3), 6) + 0.0  # + 0.0: no -0.0
+    pb = np.round(np.asarray(b, dtype=np.float64).reshape(-1, 3), 6) + 0.0
+    differ = pa != pb
+    first = np.argmax(differ, axis=1)
+    rows = np.arange(len(pa))
+    swap = differ.any(axis=1) & (pb[rows, first] < pa[rows, first])
+    both = np.where(swap[:, None], np.hstack([pb, pa]), np.hstack([pa, pb]))
+    return list(map(tuple, both.tolist()))
 
 
 @dataclass(frozen=True)

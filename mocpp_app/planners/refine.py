@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mocpp_app.coverage.cache import edge_key
+from mocpp_app.coverage.cache import edge_keys
 from mocpp_app.coverage.views import snapshot_positions
 from mocpp_app.energy import edge_lengths, edge_vectors, energies_of_edges, path_energy, turn_cosines_of
 from mocpp_app.errors import MocppError
@@ -317,7 +317,7 @@ class CoverageView:
     edges' visibility rows. Only a ranking aid: every candidate is still scored by the real engine."""
 
     def __init__(self, problem, points: np.ndarray, areas: np.ndarray) -> None:
-        keys = [edge_key(p, q) for p, q in zip(points[:-1], points[1:])]
+        keys = edge_keys(points[:-1], points[1:])
         recs = [problem.cache.get(k) for k in keys]
         if any(r is None for r in recs):  # evicted from the memo: score the path again (recomputes)
             problem.evaluate(points)
@@ -400,10 +400,11 @@ class CoarseScreen:
         """Full-fidelity frames the path's edges not yet in the memo would render."""
         s = self.problem.settings
         cams = len(s.cameras())
+        keys = edge_keys(points[:-1], points[1:])
         return sum(
             cams * len(snapshot_positions(p, q, s.snapshot_spacing))
-            for p, q in zip(points[:-1], points[1:])
-            if edge_key(p, q) not in self.problem.cache
+            for p, q, k in zip(points[:-1], points[1:], keys)
+            if k not in self.problem.cache
         )
 
     def split(
