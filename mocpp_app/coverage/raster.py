@@ -29,8 +29,8 @@ ties):
 
 Quality limits (coverage/views.py: max incidence, max GSD) are applied per fragment in every mode, by
 programs made on first use (the unlimited programs stay as they are): the vertex shader passes, flat,
-the piece's plane distance from the eye, its normal in view space and its counting ball (the normal is
-a per-vertex attribute: the vertex buffer is a triangle soup); the fragment shader intersects its
+the piece's view-space normal scaled by its counting ball's radius over its plane distance (the normal
+is a per-vertex attribute: the vertex buffer is a triangle soup); the fragment shader intersects its
 pixel's ray with that plane (QUALITY_RULE). ``single``,
 ``culled`` and ``readback`` write ID 0 (nothing) where the nearest fragment does not count, but its
 depth always (it still hides what is behind it); ``prepass`` marks only counting fragments, and
@@ -120,51 +120,76 @@ void main() {
 # the fragment's depth (measured on llvmpipe, manifold, both rules in one process, 6 repetitions:
 # limits' extra cost per frame 1.14-1.19x from the window depth, 1.10-1.12x this way, same covered
 # sets; `bench coverage` gives 1.15-1.16x; interpolating the world position cost 30-60 % per frame
-# on the sphere).
+# on the sphere). Applying the rule in the ID-buffer modes' compute scan instead (once per pixel, on
+# the unlimited ID pass's winner, the piece's plane from a buffer) cost 1.8-2.6x per frame on
+# llvmpipe (ssiv, manifold): per-invocation work there is far dearer than per-fragment work.
 # inv_cos2 = 1 / cos_max^2 (0: no incidence limit); gsd_ratio = max_gsd / gsd_scale (0: no GSD
 # limit); gsd_scale = 1000 x the pixel angle (mm per m); pix_tan = 2 tan(fov/2) / pixels per axis.
-QUALITY_VERTEX_SHADER = """
-#version 430
-in vec3 in_position;
-in vec3 in_normal;
-uniform mat4 mvp;
+# The vertex shaders hand the fragments one flat vec3, the view-space normal scaled by k = rho / d
+# (k^2 = inv_cos2, or gsd_ratio / d if smaller; 0 for an eye in the plane, which sees nothing): the rule
+# divided by d^2 is then 1 + |s|^2 <= (m . (s, -1))^2 with m = k n_v, three flat floats and no
+# division per fragment (five floats before: rho2, plane_d and n_v; measured in one process, engines
+# alternated: the limits' extra cost per frame 1.189 -> 1.162 on the statue, 1.156 -> 1.150 on the
+# manifold, 1.164 -> 1.163 on ssiv). best_gsd's GSD, r^2 x gsd_scale
+# / d, is gsd_scale x gsd_dk2 x (1 + |s|^2) / (m . (s, -1))^2 with gsd_dk2 = d k^2 (a fourth flat
+# float that the linker drops from every program but best_gsd's).
+QUALITY_BALL = """
 uniform vec3 eye;
 uniform mat3 view_rot;
 uniform float inv_cos2;
 uniform float gsd_ratio;
-flat out float rho2;
-flat out float plane_d;
-flat out vec3 view_normal;
-invariant gl_Position;
-void main() {
-    float d = abs(dot(in_position - eye, in_normal));
+flat out vec3 rule_n;
+flat out float gsd_dk2;
+float ball(float d) {
     float r2 = 3.0e38;
     if (inv_cos2 > 0.0) r2 = d * d * inv_cos2;
     if (gsd_ratio > 0.0) r2 = min(r2, gsd_ratio * d);
-    rho2 = r2;
-    plane_d = d;
-    view_normal = view_rot * in_normal;
+    return r2;
+}
+void set_rule(float d, vec3 n) {
+    float k2 = 0.0;
+    if (d > 0.0) {
+        k2 = 1.0e30;
+        if (inv_cos2 > 0.0) k2 = inv_cos2;
+        if (gsd_ratio > 0.0) k2 = min(k2, gsd_ratio / d);
+    }
+    rule_n = sqrt(k2) * (view_rot * n);
+    gsd_dk2 = d * k2;
+}
+"""
+QUALITY_VERTEX_SHADER = (
+    """
+#version 430
+in vec3 in_position;
+in vec3 in_normal;
+uniform mat4 mvp;
+invariant gl_Position;
+"""
+    + QUALITY_BALL
+    + """
+void main() {
+    set_rule(abs(dot(in_position - eye, in_normal)), in_normal);
     gl_Position = mvp * vec4(in_position, 1.0);
 }
 """
-# s: the pixel's view-space slope. counts() is the rule (rho2 > 0: an eye in the plane sees nothing);
-# ray_r2() the squared distance itself (best_gsd's GSD).
+)
+# s: the pixel's view-space slope. counts() is the rule; gsd() the pixel's GSD in mm (best_gsd).
 QUALITY_RULE = """
 uniform vec2 pix_tan;
 uniform vec2 tan_half;
-flat in float rho2;
-flat in float plane_d;
-flat in vec3 view_normal;
+uniform float gsd_scale;
+flat in vec3 rule_n;
+flat in float gsd_dk2;
 vec2 slope() { return gl_FragCoord.xy * pix_tan - tan_half; }
 bool counts() {
     vec2 s = slope();
-    float c = dot(view_normal.xy, s) - view_normal.z;
-    return rho2 > 0.0 && plane_d * plane_d * (1.0 + dot(s, s)) <= rho2 * c * c;
+    float c = dot(rule_n.xy, s) - rule_n.z;
+    return 1.0 + dot(s, s) <= c * c;
 }
-float ray_r2() {
+float gsd() {
     vec2 s = slope();
-    float c = dot(view_normal.xy, s) - view_normal.z;
-    return plane_d * plane_d * (1.0 + dot(s, s)) / max(c * c, 1e-30);
+    float c = dot(rule_n.xy, s) - rule_n.z;
+    return gsd_scale * gsd_dk2 * (1.0 + dot(s, s)) / max(c * c, 1e-30);
 }
 """
 QUALITY_ID_FRAGMENT_SHADER = (
@@ -184,7 +209,6 @@ QUALITY_MARK_FRAGMENT_SHADER = (
 layout(early_fragment_tests) in;
 uniform uint id_offset;
 uniform int want_gsd;
-uniform float gsd_scale;
 layout(std430, binding = 1) buffer Seen { uint bits[]; };
 layout(std430, binding = 2) buffer Best { uint best[]; };
 """
@@ -192,12 +216,11 @@ layout(std430, binding = 2) buffer Best { uint best[]; };
     + """
 void main() {
     if (!counts()) return;
-    float r2 = ray_r2();
     uint j = uint(gl_PrimitiveID) + id_offset;
     uint m = 1u << (j & 31u);
     if ((bits[j >> 5] & m) == 0u) atomicOr(bits[j >> 5], m);
     if (want_gsd != 0) {
-        uint g = floatBitsToUint(min(r2 * gsd_scale / plane_d, 1e30));  // r x scale / cos
+        uint g = floatBitsToUint(min(gsd(), 1e30));
         if (g < best[j]) atomicMin(best[j], g);
     }
 }
@@ -235,32 +258,20 @@ void main() {
 # The ID-buffer modes keep the rule on every fragment: splitting their one pass into three draws
 # changes which fragment wins an exact depth tie (13 faces on 20 ssiv edges), and a veto pass after
 # the unlimited ID pass (EQUAL depth, the winner clears its ID) cost more than it saved (+47 % vs +14 %).
-SPLIT_VERTEX_SHADER = """
+SPLIT_VERTEX_SHADER = (
+    """
 #version 430
 in vec3 in_position;
 in vec3 in_normal;
 in vec4 in_ball;
 uniform mat4 mvp;
-uniform vec3 eye;
-uniform mat3 view_rot;
-uniform float inv_cos2;
-uniform float gsd_ratio;
 uniform int keep;
-flat out float rho2;
-flat out float plane_d;
-flat out vec3 view_normal;
 invariant gl_Position;
-float ball(float d) {
-    float r2 = 3.0e38;
-    if (inv_cos2 > 0.0) r2 = d * d * inv_cos2;
-    if (gsd_ratio > 0.0) r2 = min(r2, gsd_ratio * d);
-    return r2;
-}
+"""
+    + QUALITY_BALL
+    + """
 void main() {
-    float d = abs(dot(in_position - eye, in_normal));
-    rho2 = ball(d);
-    plane_d = d;
-    view_normal = view_rot * in_normal;
+    set_rule(abs(dot(in_position - eye, in_normal)), in_normal);
     float rc = ball(abs(dot(in_ball.xyz - eye, in_normal)));
     float c = distance(in_ball.xyz, eye);
     float hi = c + in_ball.w;
@@ -270,6 +281,7 @@ void main() {
     gl_Position = (keep & (1 << cls)) != 0 ? p : vec4(2.0, 2.0, 2.0, 1.0);
 }
 """
+)
 QUALITY_VERTEX_SHADER_330 = QUALITY_VERTEX_SHADER.replace("#version 430", "#version 330 core")
 QUALITY_ID_FRAGMENT_SHADER_330 = QUALITY_ID_FRAGMENT_SHADER.replace("#version 430", "#version 330 core")
 # Meshes with at most this many drawn pieces use the depth pre-pass (measured: sphere, 1344 pieces,
