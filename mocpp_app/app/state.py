@@ -44,7 +44,11 @@ __all__ = [
     "plan_uid",
 ]
 
-START_GUARD_S = 1.5  # a second Start within this time of an accepted one is a double click
+# A second Start within this time of an accepted one (counted from when its start is done) is a
+# double click. 1.5 s let a double click start two runs on a 2-core host also running an experiment
+# and the test suite: the second press, sent before the page learnt Start was disabled, was handled
+# more than 1.5 s after the first start was done. Start stays disabled for this long after a run.
+START_GUARD_S = 3.0
 
 
 class WorkbenchState(StructureState, RunRegistry, PlanSelection, Refining, SessionIO, Comparison):
