@@ -130,9 +130,9 @@ void main() {
 # divided by d^2 is then 1 + |s|^2 <= (m . (s, -1))^2 with m = k n_v, three flat floats and no
 # division per fragment (five floats before: rho2, plane_d and n_v; measured in one process, engines
 # alternated: the limits' extra cost per frame 1.189 -> 1.162 on the statue, 1.156 -> 1.150 on the
-# manifold, 1.164 -> 1.163 on ssiv). best_gsd's GSD, r^2 x gsd_scale
-# / d, is gsd_scale x gsd_dk2 x (1 + |s|^2) / (m . (s, -1))^2 with gsd_dk2 = d k^2 (a fourth flat
-# float that the linker drops from every program but best_gsd's).
+# manifold, 1.164 -> 1.163 on ssiv). best_gsd's GSD, r^2 x gsd_scale / d, is gsd_scale x gsd_dk2 x
+# (1 + |s|^2) / (m . (s, -1))^2 with gsd_dk2 = d k^2 (a fourth flat float that the linker drops from
+# every program but best_gsd's).
 QUALITY_BALL = """
 uniform vec3 eye;
 uniform mat3 view_rot;
