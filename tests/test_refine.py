@@ -210,6 +210,16 @@ def test_cli_bad_plan_id_or_file_is_one_line(run_file, tmp_path, capsys):
     assert not (tmp_path / "x.json").exists()
 
 
+def _changed_span(cur: np.ndarray, new: np.ndarray) -> tuple[int, int]:
+    """(lo, hi): new replaces cur[lo:hi], by coordinates (longest common prefix, then suffix)."""
+    m = min(len(cur), len(new))
+    same = np.all(cur[:m] == new[:m], axis=1)
+    pre = m if same.all() else int(np.argmin(same))
+    same_end = np.all(cur[len(cur) - m :][::-1] == new[len(new) - m :][::-1], axis=1)
+    suf = min(m if same_end.all() else int(np.argmin(same_end)), m - pre)
+    return pre, len(cur) - suf
+
+
 @pytest.mark.parametrize("n", [2, 3, 5, 40])
 def test_incremental_pricing_equals_whole_path_energies(n):
     """priced() takes each candidate's energy from the window around its change; it must give every
@@ -218,10 +228,14 @@ def test_incremental_pricing_equals_whole_path_energies(n):
 
     rng = np.random.default_rng(n)
     points = np.round(np.cumsum(rng.normal(size=(n, 3)) * 3.0, axis=0), 4)
+    if n > 3:  # a path that passes a point twice: spans compare coordinates, not table rows
+        points[n // 2] = points[1]
     cands = rf.candidate_moves(points)
     assert cands.size == n and {k for k, _ in cands.groups} >= ({"drop", "two_opt"} if n > 3 else set())
     floor = 0.8
-    labels, paths, energies = rf.priced(cands, 0.1, 1.0, floor, np.inf)
+    labels, paths, energies, spans = rf.priced(cands, 0.1, 1.0, floor, np.inf)
+    for row, (lo, hi) in zip(paths, spans):
+        assert (lo, hi) == _changed_span(points, cands.table[row])
     want = {}
     for kind, idx in cands.groups:
         if idx.shape[1] < 2:

@@ -256,8 +256,10 @@ def candidate_moves(points: np.ndarray, kinds: tuple[str, ...] = MOVE_KINDS) -> 
 
 
 def priced(cands: Candidates, w_trans: float, w_rot: float, min_edge: float, below: float):
-    """(kind, index array) of every candidate whose path energy is below `below`, cheapest first, with
-    its path energy; candidates with an edge shorter than `min_edge` are left out.
+    """(kinds, index arrays, path energies, spans) of every candidate whose path energy is below
+    `below`, cheapest first; candidates with an edge shorter than `min_edge` are left out. A span
+    (lo, hi) says where the candidate's points differ from the current path's (coordinates, not table
+    indices): it replaces cur[lo:hi] by its own points [lo, m - (n - hi)) (the refinement's Stretch).
 
     Incremental: a candidate equals the current path but for one stretch, so its energy is the
     current path's minus that of the current window around the stretch plus that of its own window
@@ -272,7 +274,8 @@ def priced(cands: Candidates, w_trans: float, w_rot: float, min_edge: float, bel
     base = w_trans * edge_sum[-1] + w_rot * turn_sum[-1]
     shortest_before = np.r_[np.inf, np.minimum.accumulate(length)]  # [a]: over edges 0..a-1
     shortest_after = np.r_[np.minimum.accumulate(length[::-1])[::-1], np.inf]  # [b]: edges b..n-2
-    kinds, paths, energies = [], [], []
+    canon = _coordinate_ids(table)  # equal ids: equal coordinates (a new point may repeat an old one)
+    kinds, paths, energies, spans = [], [], [], []
     for kind, idx in cands.groups:
         if len(idx) == 0 or idx.shape[1] < 2:
             continue
@@ -305,9 +308,35 @@ def priced(cands: Candidates, w_trans: float, w_rot: float, min_edge: float, bel
             kinds += [kind] * len(ok)
             paths += list(block[ok])
             energies += e[ok].tolist()
+            spans.append(_spans(canon, block[ok], n))
     energies = np.asarray(energies, dtype=float)
     order = np.argsort(energies, kind="stable")
-    return [kinds[k] for k in order], [paths[k] for k in order], energies[order]
+    spans = np.concatenate(spans)[order] if spans else np.zeros((0, 2), dtype=np.int64)
+    return [kinds[k] for k in order], [paths[k] for k in order], energies[order], spans
+
+
+def _coordinate_ids(table: np.ndarray) -> np.ndarray:
+    """(T,) ids of the table's points, equal where the coordinates are equal (-0.0 == 0.0)."""
+    order = np.lexsort(table.T[::-1])
+    rows = table[order]
+    ids = np.empty(len(table), dtype=np.int64)
+    ids[order] = np.r_[0, np.cumsum(np.any(rows[1:] != rows[:-1], axis=1))]
+    return ids
+
+
+def _spans(canon: np.ndarray, block: np.ndarray, n: int) -> np.ndarray:
+    """(C, 2) (lo, hi) of candidates `block` (C, m) of a path of n points: cur[lo:hi] is what they
+    change, by coordinates: the longest common prefix and (not overlapping it) suffix kept."""
+    m = block.shape[1]
+    k = min(m, n)
+    if not len(block):
+        return np.zeros((0, 2), dtype=np.int64)
+    ids = canon[block]
+    head = ids[:, :k] != canon[:k]
+    pre = np.where(head.any(axis=1), head.argmax(axis=1), k)
+    tail = ids[:, m - k :][:, ::-1] != canon[n - k : n][::-1]
+    suf = np.minimum(np.where(tail.any(axis=1), tail.argmax(axis=1), k), k - pre)
+    return np.stack([pre, n - suf], axis=1)
 
 
 # -- the incremental coverage view -------------------------------------------------------------------
@@ -542,19 +571,18 @@ def refine_plan(
         cands = candidate_moves(cur, tier)
         base = path_energy(cur, s.w_trans, s.w_rot)
         floor = min(min_edge, short) * (1 - 1e-9)
-        labels, paths, energies = priced(cands, s.w_trans, s.w_rot, floor, base - ENERGY_TOL)
+        labels, paths, energies, spans = priced(cands, s.w_trans, s.w_rot, floor, base - ENERGY_TOL)
         if not paths:
             return []
         view = CoverageView(problem, cur, areas)
         slack = max(0.0, (cap - cur_ev.coverage_score) * total)
         out = []
-        for kind, idx, e in zip(labels, paths, energies):
+        for kind, idx, e, (lo, hi) in zip(labels, paths, energies, spans.tolist()):
             pts = cands.table[idx]
-            stretch = _stretch(cur, pts)
+            stretch = (lo, hi, pts[lo : len(pts) - (n - hi)])
             sig = _signature(cur, stretch)
             if sig in failed:
                 continue
-            lo, hi, _ = stretch
             lost = view.lost_area(max(lo - 1, 0), min(hi, n - 1))
             out.append(_Candidate(kind, pts, stretch, sig, base - float(e), max(0.0, lost - slack)))
         unit = float(np.median(areas)) if len(areas) else 1.0
@@ -662,17 +690,6 @@ def refine_plan(
         elapsed_s=time.monotonic() - started,
         stopped=stopped,
     )
-
-
-def _stretch(cur: np.ndarray, new: np.ndarray) -> Stretch:
-    """Where a candidate path differs from the current one: cur[lo:hi] is replaced by `points`."""
-    m = min(len(cur), len(new))
-    same = np.all(cur[:m] == new[:m], axis=1)
-    pre = m if same.all() else int(np.argmin(same))
-    same_end = np.all(cur[len(cur) - m :][::-1] == new[len(new) - m :][::-1], axis=1)
-    suf = m if same_end.all() else int(np.argmin(same_end))
-    suf = min(suf, m - pre)
-    return pre, len(cur) - suf, new[pre : len(new) - suf]
 
 
 def _signature(cur: np.ndarray, stretch: Stretch) -> bytes:
