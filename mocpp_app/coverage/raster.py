@@ -112,49 +112,39 @@ void main() {
 """
 # Quality (coverage/views.py `counts`). On a triangle's plane, at distance d from the eye, a point at
 # distance r counts when cos(incidence) = d / r >= cos_max and r x gsd_scale / cos <= max_gsd, i.e.
-# r^2 <= d^2 / cos_max^2 and r^2 <= max_gsd x d / gsd_scale: a ball around the eye whose radius is
-# constant per triangle. The vertex shader computes it from the piece's normal (flat outputs); a
-# fragment gets r^2 from its window position alone: the ray through the pixel, (s, -1) in view space,
-# meets the triangle's plane at r^2 = d^2 (1 + |s|^2) / (n_v . (s, -1))^2 with n_v the view-space
-# normal, so the rule is d^2 (1 + |s|^2) <= rho^2 (n_v . (s, -1))^2, without a division and without
-# the fragment's depth (measured on llvmpipe, manifold, both rules in one process, 6 repetitions:
-# limits' extra cost per frame 1.14-1.19x from the window depth, 1.10-1.12x this way, same covered
-# sets; `bench coverage` gives 1.15-1.16x; interpolating the world position cost 30-60 % per frame
-# on the sphere). Applying the rule in the ID-buffer modes' compute scan instead (once per pixel, on
-# the unlimited ID pass's winner, the piece's plane from a buffer) cost 1.8-2.6x per frame on
-# llvmpipe (ssiv, manifold): per-invocation work there is far dearer than per-fragment work.
+# r^2 <= d^2 / cos_max^2 and r^2 <= max_gsd x d / gsd_scale: a ball around the eye whose radius rho
+# is constant per triangle. The vertex shaders compute rho^2 from the piece's normal (one flat float);
+# a fragment gets r^2 from its window position and gl_FragCoord.w = 1 / w (w: the hit point's depth
+# along the view axis, which the rasterizer interpolates anyway): the ray through the pixel is
+# (s, -1) in view space, so r^2 = w^2 (1 + |s|^2) and the rule is 1 + |s|^2 <= rho^2 (1 / w)^2, no
+# division (QUALITY_RULE). Measured on llvmpipe, limits' extra cost per frame, engines alternated in
+# one process, median of 4: the view-space normal scaled by rho / d as a flat vec3 and the plane's
+# slope in the fragment, 1.166 / 1.153 / 1.157 on the statue / manifold / ssiv; this rule 1.131 /
+# 1.147 / 1.134 (same covered sets: tests/test_quality.py). Before that: five flat floats 1.189 /
+# 1.156 / 1.164; the window depth 1.14-1.19x on the manifold; interpolating the world position cost
+# 30-60 % per frame on the sphere. Applying the rule in the ID-buffer modes' compute scan instead
+# (once per pixel, on the unlimited ID pass's winner, the piece's plane from a buffer) cost 1.8-2.6x
+# per frame on llvmpipe (ssiv, manifold): per-invocation work there is far dearer than per-fragment.
 # inv_cos2 = 1 / cos_max^2 (0: no incidence limit); gsd_ratio = max_gsd / gsd_scale (0: no GSD
 # limit); gsd_scale = 1000 x the pixel angle (mm per m); pix_tan = 2 tan(fov/2) / pixels per axis.
-# The vertex shaders hand the fragments one flat vec3, the view-space normal scaled by k = rho / d
-# (k^2 = inv_cos2, or gsd_ratio / d if smaller; 0 for an eye in the plane, which sees nothing): the rule
-# divided by d^2 is then 1 + |s|^2 <= (m . (s, -1))^2 with m = k n_v, three flat floats and no
-# division per fragment (five floats before: rho2, plane_d and n_v; measured in one process, engines
-# alternated: the limits' extra cost per frame 1.189 -> 1.162 on the statue, 1.156 -> 1.150 on the
-# manifold, 1.164 -> 1.163 on ssiv). best_gsd's GSD, r^2 x gsd_scale / d, is gsd_scale x gsd_dk2 x
-# (1 + |s|^2) / (m . (s, -1))^2 with gsd_dk2 = d k^2 (a fourth flat float that the linker drops from
+# An eye in the plane (d = 0) gets rho = 0 and sees nothing. best_gsd's GSD, r^2 x gsd_scale / d, is
+# gsd_scale (1 + |s|^2) / (d (1 / w)^2), with d a second flat float (dropped by the linker from
 # every program but best_gsd's).
 QUALITY_BALL = """
 uniform vec3 eye;
-uniform mat3 view_rot;
 uniform float inv_cos2;
 uniform float gsd_ratio;
-flat out vec3 rule_n;
-flat out float gsd_dk2;
+flat out float rule_r2;
+flat out float gsd_d;
 float ball(float d) {
     float r2 = 3.0e38;
     if (inv_cos2 > 0.0) r2 = d * d * inv_cos2;
     if (gsd_ratio > 0.0) r2 = min(r2, gsd_ratio * d);
     return r2;
 }
-void set_rule(float d, vec3 n) {
-    float k2 = 0.0;
-    if (d > 0.0) {
-        k2 = 1.0e30;
-        if (inv_cos2 > 0.0) k2 = inv_cos2;
-        if (gsd_ratio > 0.0) k2 = min(k2, gsd_ratio / d);
-    }
-    rule_n = sqrt(k2) * (view_rot * n);
-    gsd_dk2 = d * k2;
+void set_rule(float d) {
+    rule_r2 = ball(d);
+    gsd_d = d;
 }
 """
 QUALITY_VERTEX_SHADER = (
@@ -168,7 +158,7 @@ invariant gl_Position;
     + QUALITY_BALL
     + """
 void main() {
-    set_rule(abs(dot(in_position - eye, in_normal)), in_normal);
+    set_rule(abs(dot(in_position - eye, in_normal)));
     gl_Position = mvp * vec4(in_position, 1.0);
 }
 """
@@ -178,18 +168,18 @@ QUALITY_RULE = """
 uniform vec2 pix_tan;
 uniform vec2 tan_half;
 uniform float gsd_scale;
-flat in vec3 rule_n;
-flat in float gsd_dk2;
+flat in float rule_r2;
+flat in float gsd_d;
 vec2 slope() { return gl_FragCoord.xy * pix_tan - tan_half; }
 bool counts() {
     vec2 s = slope();
-    float c = dot(rule_n.xy, s) - rule_n.z;
-    return 1.0 + dot(s, s) <= c * c;
+    float iw = gl_FragCoord.w;
+    return 1.0 + dot(s, s) <= rule_r2 * iw * iw;
 }
 float gsd() {
     vec2 s = slope();
-    float c = dot(rule_n.xy, s) - rule_n.z;
-    return gsd_scale * gsd_dk2 * (1.0 + dot(s, s)) / max(c * c, 1e-30);
+    float iw = gl_FragCoord.w;
+    return gsd_scale * (1.0 + dot(s, s)) / max(gsd_d * iw * iw, 1e-30);
 }
 """
 QUALITY_ID_FRAGMENT_SHADER = (
@@ -271,7 +261,7 @@ invariant gl_Position;
     + QUALITY_BALL
     + """
 void main() {
-    set_rule(abs(dot(in_position - eye, in_normal)), in_normal);
+    set_rule(abs(dot(in_position - eye, in_normal)));
     float rc = ball(abs(dot(in_ball.xyz - eye, in_normal)));
     float c = distance(in_ball.xyz, eye);
     float hi = c + in_ball.w;
@@ -520,15 +510,10 @@ class RasterEngine:
 
     @staticmethod
     def _set_pose(programs, group: CameraViews, k: int) -> None:
-        """The per-frame uniforms of limited programs: the eye, and the view rotation (rows right,
-        up, -forward as in look_at; column-major for GLSL) that turns normals into view space."""
+        """The per-frame uniform of limited programs: the eye (the planes' distances from it)."""
         eye = tuple(float(v) for v in group.eyes[k])
-        rotation = look_at(group.eyes[k], group.forward[k], group.up[k])[:3, :3]
-        columns = tuple(float(v) for v in rotation.T.ravel())
         for prog, _ in programs:
             prog["eye"].value = eye
-            if "view_rot" in prog:  # optimised out where no fragment applies the rule
-                prog["view_rot"].value = columns
 
     def _target(self, size: int | tuple[int, int]):
         """Depth (and ID) targets of an image `size` (width, height), or n for n x n."""
