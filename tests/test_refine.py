@@ -82,14 +82,17 @@ def test_coverage_view_lost_area_is_what_the_rest_of_the_path_does_not_see(spher
     view = rf.CoverageView(sphere_problem, pts, areas)
     recs = sphere_problem.edge_records(pts[:-1], pts[1:])
     n_edges = len(pts) - 1
-    for r0, r1 in [(0, 1), (2, 4), (n_edges - 2, n_edges), (1, n_edges - 1)]:
+    pairs = [(0, 1), (2, 4), (n_edges - 2, n_edges), (1, n_edges - 1), (2, 4), (0, n_edges)]
+    expected = []
+    for r0, r1 in pairs:
         rest = np.zeros(len(areas), dtype=bool)
         for e, rec in enumerate(recs):
             if not (r0 <= e < r1) and not rec.collides:
                 rest[rec.visible] = True
-        expected = float(areas[ev.covered & ~rest].sum())
-        assert view.lost_area(r0, r1) == pytest.approx(expected, abs=1e-9)
-    assert view.lost_area(0, n_edges) == pytest.approx(ev.covered_area)
+        expected.append(float(areas[ev.covered & ~rest].sum()))
+    got = view.lost_areas(*np.array(pairs).T)  # a pair given twice: computed once, answered twice
+    assert got == pytest.approx(expected, abs=1e-9)
+    assert got[-1] == pytest.approx(ev.covered_area)
 
 
 def test_detour_is_removed_energy_strictly_lower_coverage_no_worse(sphere_problem, detour):

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -358,16 +358,16 @@ class CoverageView:
         self.prefix = np.cumsum(rows, axis=0, dtype=np.int32)  # (E + 1, F)
         self.count = self.prefix[-1]
         self.areas = areas
-        self._lost: dict[tuple[int, int], float] = {}
 
-    def lost_area(self, r0: int, r1: int) -> float:
-        """Area seen only by edges r0..r1-1 (what removing them loses unless new edges see it)."""
-        key = (r0, r1)
-        if key not in self._lost:
-            removed = self.prefix[r1] - self.prefix[r0]
-            lost = (self.count > 0) & (removed == self.count)
-            self._lost[key] = float(self.areas[lost].sum())
-        return self._lost[key]
+    def lost_areas(self, r0: np.ndarray, r1: np.ndarray) -> np.ndarray:
+        """Per pair, the area seen only by edges r0..r1-1 (what removing them loses unless new edges
+        see it); each distinct pair computed once."""
+        pairs, inverse = np.unique(np.stack([r0, r1], axis=1), axis=0, return_inverse=True)
+        out = np.empty(len(pairs))
+        for u, (a, b) in enumerate(pairs.tolist()):
+            removed = self.prefix[b] - self.prefix[a]
+            out[u] = float(self.areas[(self.count > 0) & (removed == self.count)].sum())
+        return out[inverse.ravel()]
 
 
 # -- the search --------------------------------------------------------------------------------------
@@ -564,43 +564,43 @@ def refine_plan(
             parts.append(evaluations / max_evaluations)
         return min(1.0, max(parts)) if parts else None
 
-    def ranked(tier: tuple[str, ...]) -> list[_Candidate]:
-        """The tier's cheaper candidates of `cur`, not known to fail, best bet first."""
-        n = len(cur)
-        short = float(edge_lengths(cur).min())
-        cands = candidate_moves(cur, tier)
-        base = path_energy(cur, s.w_trans, s.w_rot)
+    fresh: set[bytes] = set()  # candidates failed since the current ranking (it still offers them)
+
+    def fail(sig: bytes) -> None:
+        if sig not in failed:
+            failed.add(sig)
+            fresh.add(sig)
+
+    def ranked(tier: tuple[str, ...]) -> _Queue:
+        """The tier's cheaper candidates of `cur`, not known to fail when ranked, best bet first."""
+        path, n = cur, len(cur)
+        short = float(edge_lengths(path).min())
+        cands = candidate_moves(path, tier)
+        base = path_energy(path, s.w_trans, s.w_rot)
         floor = min(min_edge, short) * (1 - 1e-9)
         labels, paths, energies, spans = priced(cands, s.w_trans, s.w_rot, floor, base - ENERGY_TOL)
+        fresh.clear()
         if not paths:
-            return []
-        view = CoverageView(problem, cur, areas)
+            return _Queue(iter(()))
+        view = CoverageView(problem, path, areas)
         slack = max(0.0, (cap - cur_ev.coverage_score) * total)
-        out = []
-        for kind, idx, e, (lo, hi) in zip(labels, paths, energies, spans.tolist()):
-            pts = cands.table[idx]
-            stretch = (lo, hi, pts[lo : len(pts) - (n - hi)])
-            sig = _signature(cur, stretch)
-            if sig in failed:
-                continue
-            lost = view.lost_area(max(lo - 1, 0), min(hi, n - 1))
-            out.append(_Candidate(kind, pts, stretch, sig, base - float(e), max(0.0, lost - slack)))
+        gain = base - energies
+        r0, r1 = np.maximum(spans[:, 0] - 1, 0), np.minimum(spans[:, 1], n - 1)  # the removed edges
+        lost = np.maximum(0.0, view.lost_areas(r0, r1) - slack)
         unit = float(np.median(areas)) if len(areas) else 1.0
-        out.sort(key=lambda c: -c.gain / (1.0 + c.lost / unit))
-        return out
+        order = np.argsort(-gain / (1.0 + lost / unit), kind="stable")
 
-    def chunk_of(pending: list[_Candidate]) -> list[_Candidate]:
-        """Up to `batch` pending candidates, best first, whose stretches lie apart (taken out)."""
-        taken: list[_Candidate] = []
-        rest: list[_Candidate] = []
-        for c in pending:
-            lo, hi, _ = c.stretch
-            if len(taken) < batch and all(hi + 2 <= d.stretch[0] or d.stretch[1] + 2 <= lo for d in taken):
-                taken.append(c)
-            else:
-                rest.append(c)
-        pending[:] = rest
-        return taken
+        def made():  # a candidate is made only when a chunk reaches it
+            for k in order.tolist():
+                lo, hi = (int(v) for v in spans[k])
+                pts = cands.table[paths[k]]
+                stretch = (lo, hi, pts[lo : len(pts) - (n - hi)])
+                sig = _signature(path, stretch)
+                if sig in failed and sig not in fresh:
+                    continue
+                yield _Candidate(labels[k], pts, stretch, sig, float(gain[k]), float(lost[k]))
+
+        return _Queue(made())
 
     while True:
         why = limit()
@@ -610,11 +610,13 @@ def refine_plan(
         passed: list[tuple[str, Stretch, object]] = []
         for tier in tiers:
             pending = ranked(tier)
-            while pending and not passed:
+            while not passed:
                 why = limit()
                 if why:
                     break
-                chunk = chunk_of(pending)
+                chunk = pending.take(batch)
+                if not chunk:
+                    break
                 if max_evaluations is not None:
                     chunk = chunk[: max(1, max_evaluations - evaluations)]
                 evaluations += len(chunk)
@@ -622,7 +624,8 @@ def refine_plan(
                 if screen is not None:
                     slack = max(0.0, cap - cur_ev.coverage_score)
                     chunk, trial, out = screen.split(chunk, cur, cur_ev.collisions, slack)
-                    failed.update(c.sig for c in out)
+                    for c in out:
+                        fail(c.sig)
                     screened += len(out)
                 evs = problem.evaluate_many([c.points for c in chunk]) if chunk else []
                 for c, ev in zip(chunk, evs):
@@ -631,7 +634,7 @@ def refine_plan(
                     if good(ev):
                         passed.append((c.kind, c.stretch, ev))
                     else:
-                        failed.add(c.sig)
+                        fail(c.sig)
             if passed or limit():
                 break
         if not passed:
@@ -690,6 +693,37 @@ def refine_plan(
         elapsed_s=time.monotonic() - started,
         stopped=stopped,
     )
+
+
+class _Queue:
+    """Ranked candidates, made from the ranking as chunks reach them (a step mostly takes a few chunks
+    of the hundreds ranked); `held` are those made and passed over, in order, ahead of the rest."""
+
+    def __init__(self, source: Iterator[_Candidate]) -> None:
+        self.source = source
+        self.held: list[_Candidate] = []
+
+    def take(self, batch: int) -> list[_Candidate]:
+        """Up to `batch` candidates, best first, whose stretches lie apart (taken out)."""
+        taken: list[_Candidate] = []
+        rest: list[_Candidate] = []
+
+        def offer(c: _Candidate) -> None:
+            lo, hi, _ = c.stretch
+            if len(taken) < batch and all(hi + 2 <= d.stretch[0] or d.stretch[1] + 2 <= lo for d in taken):
+                taken.append(c)
+            else:
+                rest.append(c)
+
+        for c in self.held:
+            offer(c)
+        while len(taken) < batch:
+            c = next(self.source, None)
+            if c is None:
+                break
+            offer(c)
+        self.held = rest
+        return taken
 
 
 def _signature(cur: np.ndarray, stretch: Stretch) -> bytes:
