@@ -527,7 +527,22 @@ def _r(x: float, nd: int = 6) -> float:
     return round(float(x), nd)
 
 
+def plan_points(problem, plan: dict[str, Any]) -> np.ndarray:
+    """A run-file plan's positions, exactly as the run scored them: its grid points when its IDs are
+    this grid's (files before full-precision waypoints rounded them to 0.1 mm, and at a grazing view
+    that moved a SSIV plan's coverage score by 0.005), else the recorded positions."""
+    pts = np.asarray(plan["waypoints"], dtype=float).reshape(-1, 3)
+    ids = plan.get("waypoint_ids")
+    if ids is not None and len(ids) == len(pts) and all(0 <= int(i) < problem.grid.count for i in ids):
+        grid_pts = problem.grid.points[np.asarray(ids, dtype=np.int64)]
+        if np.allclose(grid_pts, pts, atol=1e-3):
+            return grid_pts
+    return pts
+
+
 def plan_to_dict(problem, record, plan_id: int, nondominated: bool) -> dict[str, Any]:
+    """A plan as a run file holds it. Waypoints at full precision (JSON floats round-trip exactly):
+    scoring them again gives the recorded scores, which 0.1 mm rounding did not always do."""
     pts = np.asarray(record.waypoints, dtype=float)
     return {
         "id": plan_id,
@@ -536,7 +551,7 @@ def plan_to_dict(problem, record, plan_id: int, nondominated: bool) -> dict[str,
         "energy": _r(record.energy),
         "collisions": int(record.collisions),
         "waypoint_ids": None if record.waypoint_ids is None else [int(i) for i in record.waypoint_ids],
-        "waypoints": [[_r(v, 4) for v in p] for p in pts],
+        "waypoints": pts.tolist(),
         "yaw_deg": [_r(v, 3) for v in problem.yaw_degrees(pts)],
     }
 
@@ -584,7 +599,7 @@ def plan_file(run_or_problem: dict[str, Any], plan: dict[str, Any], planner: str
         "coverage": _r(1.0 - plan["coverage_score"]),
         "energy": plan["energy"],
         "collisions": plan["collisions"],
-        "waypoints": [{"x": _r(p[0], 4), "y": _r(p[1], 4), "z": _r(p[2], 4)} for p in pts],
+        "waypoints": [{"x": float(p[0]), "y": float(p[1]), "z": float(p[2])} for p in pts],
         "edges": [
             {"from": i, "to": i + 1, "yaw_deg": _r(yaw[i], 3), "length_m": _r(lengths[i], 4)}
             for i in range(len(lengths))

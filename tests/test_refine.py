@@ -164,6 +164,35 @@ def run_file(sphere_problem, detour, tmp_path_factory):
     return path
 
 
+def test_a_run_file_gives_back_the_exact_positions_it_scored(sphere_problem, detour, tmp_path):
+    """A refined plan mixes grid points with new ones; the run file must hold every position exactly,
+    so scoring it again (mocpp evaluate, the workbench's selection) gives the recorded scores. At 0.1 mm
+    a grazing view moved a SSIV plan's coverage score by 0.005."""
+    from mocpp_app.runs import plan_file, plan_points, waypoints_from_json
+
+    res = rf.refine_plan(sphere_problem, detour[0], max_seconds=None, max_evaluations=40)
+    free = np.vstack([res.waypoints, sphere_problem.grid.points[:1] + np.pi * 1e-5])  # no 0.1 mm value
+    levels = level_plans(sphere_problem)
+    grid = np.asarray(levels[len(levels) // 2])
+    records = []
+    for plan in (free, grid):
+        ev = sphere_problem.evaluate(plan)
+        pts, pids = sphere_problem.positions(plan)
+        ids = None if pids is None else tuple(pids)
+        records.append(PlanRecord(pts, ids, ev.coverage_score, ev.energy, ev.collisions))
+    result = PlannerResult("refine", {}, 0, records, [], 2, 0.1)
+    path = tmp_path / "run.json"
+    write_json_atomic(path, run_to_dict(sphere_problem, result, (1.01, 121.0), 0.0))
+    doc = read_run_file(path)
+    for rec, plan in zip(records, doc["plans"]):
+        assert np.array_equal(np.asarray(plan["waypoints"]), rec.waypoints)  # no rounding at all
+        assert np.array_equal(plan_points(sphere_problem, plan), rec.waypoints)
+        exported = waypoints_from_json(plan_file(doc, plan, "refine"))
+        assert np.array_equal(exported, rec.waypoints)  # the plan file a vehicle export starts from
+    old = dict(doc["plans"][1], waypoints=np.round(records[1].waypoints, 4).tolist())
+    assert np.array_equal(plan_points(sphere_problem, old), records[1].waypoints)  # older files
+
+
 def _mocpp(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "mocpp_app", *args], capture_output=True, text=True, timeout=240

@@ -11,14 +11,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from mocpp_app.app.fronts import mark_front, plan_objectives, run_hypervolume
 from mocpp_app.app.run_registry import RunEntry
 from mocpp_app.app.words import one_line
 from mocpp_app.errors import MocppError
-from mocpp_app.problem import InspectionProblem
-from mocpp_app.runs import plan_to_dict
+from mocpp_app.runs import plan_points, plan_to_dict
 
 
 @dataclass
@@ -99,7 +96,7 @@ class Refining:
         try:
             problem = self.sibling_problem(base)
             res = refine_plan(
-                problem, _start_points(problem, job.source), job.max_seconds, on_step, cancel=job.cancel
+                problem, plan_points(problem, job.source), job.max_seconds, on_step, cancel=job.cancel
             )
             record = PlanRecord(res.waypoints, None, res.coverage_score, res.energy, res.collisions)
             with self.lock:
@@ -144,15 +141,3 @@ class Refining:
                 return False
             job.cancel.set()
             return True
-
-
-def _start_points(problem: InspectionProblem, plan: dict[str, Any]) -> np.ndarray:
-    """A plan's positions: its grid points when its IDs are this grid's (the run file rounds
-    positions to 0.1 mm, which would make every edge new to the memo), else the recorded ones."""
-    pts = np.asarray(plan["waypoints"], dtype=float).reshape(-1, 3)
-    ids = plan.get("waypoint_ids")
-    if ids is not None and len(ids) == len(pts) and all(0 <= int(i) < problem.grid.count for i in ids):
-        grid_pts = problem.grid.points[np.asarray(ids, dtype=np.int64)]
-        if np.allclose(grid_pts, pts, atol=1e-3):
-            return grid_pts
-    return pts

@@ -38,7 +38,8 @@ def execute_run(problem, planner_name, params, seed, termination, callback=None,
 
 
 def plan_uid(waypoints: Any) -> str:
-    """A plan's identity within a run: a hash of its waypoints as the run file writes them (0.1 mm).
+    """A plan's identity within a run: a hash of its waypoints rounded to 0.1 mm (so a run file of
+    any version, full precision or rounded, names the same plan).
 
     Plan ids of a run file are positions in the final population, and a running run's front is
     renumbered every generation, so a selection names its plan by this instead: the same plan has

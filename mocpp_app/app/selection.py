@@ -13,7 +13,7 @@ from mocpp_app.app.fronts import nearest, plan_objectives
 from mocpp_app.app.run_registry import RunEntry
 from mocpp_app.errors import MocppError
 from mocpp_app.problem import InspectionProblem
-from mocpp_app.runs import plan_to_dict
+from mocpp_app.runs import plan_points, plan_to_dict
 from mocpp_app.settings import ModelSettings
 
 
@@ -207,7 +207,7 @@ class PlanSelection:
         if problem is None:
             selection.message = "this run is on another structure; its plan is not drawn"
             return selection
-        points = np.asarray(selection.plan["waypoints"], float).reshape(-1, 3)
+        points = plan_points(problem, selection.plan)
         ev = self._inspector.submit(self._inspect, problem, points).result()
         with self.lock:
             selection.evaluation = ev.to_dict()

@@ -11,7 +11,7 @@ from mocpp_app.app.fronts import plan_objectives
 from mocpp_app.app.run_registry import RunEntry
 from mocpp_app.errors import MocppError
 from mocpp_app.geometry.structure import geometry_key_of
-from mocpp_app.runs import plan_file
+from mocpp_app.runs import plan_file, plan_points
 
 
 class SessionIO:
@@ -71,15 +71,19 @@ class SessionIO:
             self.evaluate_selection(sel)
         with self.lock:
             entry = self.runs[sel.run_key]
+        problem = self.problem_of(entry)
+        with self.lock:
             run = entry.run or {}
             if "structure" not in run and entry.problem is not None:
                 run = entry.problem.describe()
             if "structure" not in run:
                 raise MocppError("this run has not written its run file yet")
             plan = dict(sel.plan)
+            if problem is not None:  # the positions scored (evaluate_selection), written exactly
+                plan["waypoints"] = plan_points(problem, plan).tolist()
             if sel.evaluation is not None:
-                # Scores of exactly the waypoints written (the run file rounds positions to 0.1 mm),
-                # so `mocpp evaluate` on the exported file reproduces them.
+                # Scores of exactly the waypoints written (an older run file's, rounded to 0.1 mm,
+                # are mapped back to its grid points), so `mocpp evaluate` on the file reproduces them.
                 for k in ("coverage_score", "energy", "collisions"):
                     plan[k] = sel.evaluation[k]
             doc = plan_file(run, plan, entry.planner)

@@ -67,24 +67,12 @@ def _problem(doc: dict[str, Any], args):
     return InspectionProblem(structure, settings, engine=args.engine, workers=n)
 
 
-def start_points(problem, plan: dict[str, Any]) -> np.ndarray:
-    """The plan's positions: its grid points when its IDs are this grid's (the file rounds positions
-    to 0.1 mm, which would make every edge a new one), else the recorded positions."""
-    pts = np.asarray(plan["waypoints"], dtype=float).reshape(-1, 3)
-    ids = plan.get("waypoint_ids")
-    if ids is not None and len(ids) == len(pts) and all(0 <= i < problem.grid.count for i in ids):
-        grid_pts = problem.grid.points[np.asarray(ids, dtype=np.int64)]
-        if np.allclose(grid_pts, pts, atol=1e-3):
-            return grid_pts
-    return pts
-
-
 def run(args) -> int:
     from mocpp_app.commands.common import CancelOnSignal
     from mocpp_app.planners.base import PlannerResult, PlanRecord, Progress, Termination
     from mocpp_app.planners.refine import refine_plan
     from mocpp_app.planners.runner import result_hypervolume
-    from mocpp_app.runs import read_run_file, run_to_dict, show_path, write_json_with_fallback
+    from mocpp_app.runs import plan_points, read_run_file, run_to_dict, show_path, write_json_with_fallback
 
     if args.plan_id is None and not args.all_front:
         raise MocppError("give --plan-id K (the plan to refine) or --all-front")
@@ -141,7 +129,7 @@ def run(args) -> int:
 
             res = refine_plan(
                 problem,
-                start_points(problem, plan),
+                plan_points(problem, plan),
                 max_seconds=left,
                 callback=say,
                 max_evaluations=args.max_evaluations,
