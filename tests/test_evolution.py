@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mocpp_app.planners.base import Termination
-from mocpp_app.planners.circling import circling_plans
+from mocpp_app.planners.circling import circling_plans, level_plans
 from mocpp_app.planners.moead import MoeadPlanner
 from mocpp_app.planners.nsga2 import Nsga2Planner
 from mocpp_app.planners.spirals import spiral_plans
@@ -50,7 +50,7 @@ def test_nsga2_counts_real_evaluations_one_batch_per_generation(counted):
     problem, calls = counted
     gens = 8
     res = Nsga2Planner().solve(
-        problem, {"generations": gens, "pop_size": 20, "refine": False}, 1, Termination()
+        problem, {"generations": gens, "pop_size": 20, "refine": False, "trim": False}, 1, Termination()
     )
     assert res.evaluations == sum(calls)
     assert len(calls) <= gens + 1  # initial population + at most one batch per generation
@@ -66,13 +66,23 @@ def test_seeded_population_starts_from_circling_plans(sphere_problem):
     circling = {tuple(p) for p in circling_plans(sphere_problem)}
     pool = circling | {tuple(p) for p in spiral_plans(sphere_problem)}
     seeded = Nsga2Planner().solve(
-        sphere_problem, {"generations": 0, "pop_size": 40, "p_seeded": 1.0, "refine": False}, 0, Termination()
+        sphere_problem,
+        {"generations": 0, "pop_size": 40, "p_seeded": 1.0, "refine": False, "trim": False},
+        0,
+        Termination(),
     )
     assert {r.waypoint_ids for r in seeded.plans} <= circling  # the published pool by default
     assert seeded.extra["seeded_initial"] == 40
     with_spirals = Nsga2Planner().solve(
         sphere_problem,
-        {"generations": 0, "pop_size": 40, "p_seeded": 1.0, "seed_spirals": True, "refine": False},
+        {
+            "generations": 0,
+            "pop_size": 40,
+            "p_seeded": 1.0,
+            "seed_spirals": True,
+            "refine": False,
+            "trim": False,
+        },
         0,
         Termination(),
     )
@@ -129,7 +139,7 @@ def test_termination_limits_stop_nsga2(sphere_problem):
 def test_moead_mates_with_real_neighbours_and_stops_on_real_evaluations(counted):
     problem, calls = counted
     res = MoeadPlanner().solve(
-        problem, {"evaluations": 120, "pop_size": 20, "refine": False}, 3, Termination()
+        problem, {"evaluations": 120, "pop_size": 20, "refine": False, "trim": False}, 3, Termination()
     )
     assert res.evaluations == sum(calls) == 120  # exactly the budget, counted by us
     assert res.extra["platypus_nfe"] > res.evaluations  # Platypus' own counter overcounts
@@ -226,7 +236,7 @@ def test_operators_published_is_the_papers_operators_whatever_the_other_params_s
     base = {"generations": 4, "pop_size": 16}
     plain = Nsga2Planner().solve(
         sphere_problem,
-        {**base, "mutation": "reference", "seed_all": False, "refine": False},
+        {**base, "mutation": "reference", "seed_all": False, "refine": False, "trim": False},
         3,
         Termination(),
     )
@@ -246,7 +256,7 @@ def test_operators_published_is_the_papers_operators_whatever_the_other_params_s
 
 
 def test_repair_stage_adds_copies_that_see_more_and_keeps_their_sources(sphere_problem):
-    base = {"generations": 3, "pop_size": 16, "refine_evaluations": 40, "refine_plans": 3}
+    base = {"generations": 3, "pop_size": 16, "refine_evaluations": 40, "refine_plans": 3, "trim": False}
     plain = Nsga2Planner().solve(sphere_problem, {**base, "repair": False}, 5, Termination())
     params = {**base, "repair_evaluations": 90}
     repaired = Nsga2Planner().solve(sphere_problem, params, 5, Termination())  # repair is the default
@@ -276,7 +286,7 @@ def test_repair_stage_adds_copies_that_see_more_and_keeps_their_sources(sphere_p
 def test_refine_stage_replaces_front_plans_by_cheaper_ones_deterministically(sphere_problem):
     from mocpp_app.analysis.hypervolume import hypervolume
 
-    base = {"generations": 3, "pop_size": 16, "repair": False}
+    base = {"generations": 3, "pop_size": 16, "repair": False, "trim": False}
     plain = Nsga2Planner().solve(sphere_problem, {**base, "refine": False}, 5, Termination())
     params = {**base, "refine_evaluations": 40, "refine_plans": 2}
     refined = Nsga2Planner().solve(sphere_problem, params, 5, Termination())  # refine is the default
@@ -385,3 +395,50 @@ def test_a_front_plan_a_repaired_copy_dominates_is_not_refined(sphere_problem):
     assert [i["repaired_from"] for i in copies] == [0]
     copy = out[copies[0]["plan"]]
     assert copy.coverage_score <= pair.coverage_score and copy.energy <= pair.energy
+
+
+def test_trim_estimates_equal_the_scores_of_every_prefix_and_suffix(sphere_problem):
+    """The trim stage picks sub-paths by estimates from the memo; they must be the exact scores (up to
+    summation order), colliding edges (penalty, nothing seen) included."""
+    from mocpp_app.planners.trim import _estimates
+
+    levels = level_plans(sphere_problem)
+    ring = sphere_problem.grid.points[levels[len(levels) // 2][:5]]
+    through = sphere_problem.structure.centre + np.array([0.0, 0.0, 0.3])  # inside the sphere: collides
+    pts = np.vstack([ring[:3], through, ring[3:]])
+    sphere_problem.evaluate(pts)
+    pre, suf = _estimates(sphere_problem, pts)
+    n = len(pts)
+    exact = sphere_problem.evaluate_many([pts[:j] for j in range(2, n)] + [pts[k:] for k in range(1, n - 1)])
+    got = np.vstack([pre, suf])
+    assert any(e.collisions for e in exact) and any(not e.collisions for e in exact)
+    want = np.array([(e.coverage_score, e.energy) for e in exact])
+    assert np.allclose(got, want, rtol=0, atol=1e-9)
+
+
+def test_trim_stage_adds_prefixes_and_suffixes_that_join_the_front(sphere_problem):
+    from mocpp_app.analysis.hypervolume import hypervolume
+
+    base = {"generations": 4, "pop_size": 16, "refine": False, "repair": False}
+    plain = Nsga2Planner().solve(sphere_problem, {**base, "trim": False}, 5, Termination())
+    trimmed = Nsga2Planner().solve(sphere_problem, base, 5, Termination())  # trim is the default
+    assert trimmed.params["trim"] is True and "trimmed" not in plain.extra
+    info, n = trimmed.extra["trimmed"], len(plain.plans)
+    added = trimmed.plans[n:]
+    assert [(r.coverage_score, r.energy) for r in trimmed.plans[:n]] == [
+        (r.coverage_score, r.energy) for r in plain.plans
+    ]
+    assert added and info["added"] == len(added) and info["candidates"] >= info["scored"] >= len(added)
+    front = trimmed.nondominated()
+    sources = [r.waypoints for r, keep in zip(plain.plans, plain.nondominated()) if keep]
+    for k, new in enumerate(added):
+        m = len(new.waypoints)
+        assert front[n + k]  # each joins the front
+        ends = [(src[:m], src[-m:]) for src in sources if len(src) > m]
+        assert any(np.array_equal(a, new.waypoints) or np.array_equal(b, new.waypoints) for a, b in ends)
+        ev = sphere_problem.evaluate(new.waypoints)
+        assert (ev.coverage_score, ev.energy) == pytest.approx((new.coverage_score, new.energy), abs=1e-9)
+    ref = (1.01, 121.35)
+    assert hypervolume(trimmed.objectives(), ref) > hypervolume(plain.objectives(), ref)
+    again = Nsga2Planner().solve(sphere_problem, base, 5, Termination())
+    assert _signature(again) == _signature(trimmed)

@@ -46,12 +46,20 @@ def test_plan_writes_a_run_file_whose_scores_equal_evaluate(tmp_path, capsys):
     problem = InspectionProblem(load_structure("sphere"), ModelSettings(resolution=64), engine="raster")
     try:
         refined = {r["plan"] for r in run["extra"].get("refined", [])}
+        trimmed = {r["plan"]: r for r in run["extra"].get("trimmed", {}).get("plans", [])}
         for p in run["plans"]:
-            by_pos = problem.evaluate(p["waypoints"])
-            assert by_pos.energy == pytest.approx(p["energy"], abs=1e-3)
+            by_pos = problem.evaluate(p["waypoints"])  # positions written exactly: the same scores
+            assert by_pos.energy == pytest.approx(p["energy"], abs=1e-6)
+            assert by_pos.coverage_score == pytest.approx(p["coverage_score"], abs=1e-6)
+            if p["id"] in trimmed:  # a prefix or suffix of another plan of the run
+                lo, hi = trimmed[p["id"]]["waypoints"]
+                src = run["plans"][trimmed[p["id"]]["trimmed_from"]]["waypoints"]
+                assert p["waypoints"] == src[lo:hi] and (lo == 0 or hi == len(src))
             if p["waypoint_ids"] is None:  # a refined plan leaves the lattice: positions only
-                assert p["id"] in refined
-                assert by_pos.coverage_score == pytest.approx(p["coverage_score"], abs=1e-6)
+                assert (
+                    p["id"] in refined
+                    or run["plans"][trimmed[p["id"]]["trimmed_from"]]["waypoint_ids"] is None
+                )
                 continue
             by_ids = problem.evaluate(p["waypoint_ids"])
             assert by_ids.coverage_score == pytest.approx(p["coverage_score"], abs=1e-6)

@@ -64,6 +64,7 @@ PARAM_WORDS: dict[str, tuple[str, str]] = {
     "refine_seconds": ("refinement time limit", "s"),
     "refine_plans": ("plans to refine", "plans"),
     "refine_evaluations": ("refinement budget", "plans scored"),
+    "trim": ("add the front plans' shortened ends", ""),
     "operators": ("operator set", ""),
     "f": ("coverage targets f", "0–1, comma-separated"),
     "f_max": ("largest coverage target", "0–1; 0 = reachable"),

@@ -25,6 +25,7 @@ from mocpp_app.planners.base import (
 )
 from mocpp_app.planners.operators import Mutation, random_plan
 from mocpp_app.planners.refine import RefineMemory
+from mocpp_app.planners.trim import trimmed_front
 
 # `--operators published`: the paper's operators exactly, whatever the other parameters' defaults are.
 OPERATOR_PRESETS = ("declared", "published")
@@ -34,6 +35,7 @@ PUBLISHED = {
     "seed_spirals": False,
     "refine": False,
     "repair": False,
+    "trim": False,
 }
 
 
@@ -293,10 +295,13 @@ class EvolutionRun:
         plans (planners/refine.py)."""
         plans = merge_plans([(g, r) for g, r in population if r is not None], self.archive)
         refined: list[dict[str, Any]] = []
+        trimmed: dict[str, Any] = {}
         if params.get("refine") and not cancelled and not self.stop.cancel.is_set():
             plans, refined = refine_front(self.problem, plans, params, self.stop)
-            if refined:
-                self.report_refined(generation, plans)
+        if params.get("trim") and not cancelled and not self.stop.cancel.is_set():
+            plans, trimmed = trimmed_front(self.problem, plans)
+        if refined or trimmed.get("added"):
+            self.report_refined(generation, plans)
         info = {
             "generations": generation,
             "seeded_initial": self.start.n_seeded,
@@ -305,6 +310,7 @@ class EvolutionRun:
             "front_plans_outside_population": len(plans) - len({tuple(g) for g, _ in population}),
             **(extra or {}),
             **({"refined": refined} if refined else {}),
+            **({"trimmed": trimmed} if trimmed else {}),
         }
         elapsed = time.monotonic() - self.started
         # A stop during the refinement or repair cut them short: the run is not what its parameters

@@ -70,10 +70,16 @@ COMMON_PARAMS = (
         1_000_000,
     ),
     Param(
+        "trim",
+        True,
+        "at the very end, add the prefixes and suffixes of the front plans that join the front (their"
+        " edges are all scored: no rendering)",
+    ),
+    Param(
         "operators",
         "declared",
         "declared: the operators the other parameters say; published: the paper's operators exactly "
-        "(reference mutation, no spiral seeds, no refinement), whatever those say",
+        "(reference mutation, no spiral seeds, no refinement, no trimming), whatever those say",
         choices=evo.OPERATOR_PRESETS,
     ),
 )
