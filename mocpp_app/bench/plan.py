@@ -168,6 +168,12 @@ def run(args) -> int:
             f"screen_frames_rendered {v.screen_frames} ({per_frame:.2f} ms/frame, {v.screen_seconds:.1f} s:"
             " the refinement's coarse screen, not in the figures above)"
         )
+    trimmed = result.extra.get("trimmed")
+    if trimmed:
+        lines.append(
+            f"trimmed_plans {trimmed['added']} of {trimmed['candidates']} prefixes and suffixes"
+            f" ({trimmed['scored']} scored, {trimmed['seconds']:.2f} s)"
+        )
     if beside is not None:
         pub_wall, pub_best = min(b[0] for b in beside), beside[0][2]
         cpus = [b[1] for b in beside]
