@@ -287,16 +287,7 @@ class VisibilityService:
         (a view carries its camera); that work is counted apart, in `screen_*`."""
         t0 = time.perf_counter()
         out, frames = self._visible_sets(self.edge_groups(edges, settings))
-        seconds = time.perf_counter() - t0
-        with self._count_lock:
-            if settings is None:
-                self.edges_computed += len(edges)
-                self.frames_rendered += frames
-                self.seconds += seconds
-            else:
-                self.screen_edges += len(edges)
-                self.screen_frames += frames
-                self.screen_seconds += seconds
+        self._count(frames, time.perf_counter() - t0, len(edges), screen=settings is not None)
         return out
 
     def edge_groups(
@@ -322,10 +313,20 @@ class VisibilityService:
         """Visible set of each group of views, spread over the worker processes."""
         t0 = time.perf_counter()
         out, frames = self._visible_sets(groups)
-        with self._count_lock:
-            self.frames_rendered += frames
-            self.seconds += time.perf_counter() - t0
+        self._count(frames, time.perf_counter() - t0)
         return out
+
+    def _count(self, frames: int, seconds: float, edges: int = 0, screen: bool = False) -> None:
+        """Add a batch to the counters: the model's own frames, or a coarse screen's (`screen_*`)."""
+        with self._count_lock:
+            if screen:
+                self.screen_edges += edges
+                self.screen_frames += frames
+                self.screen_seconds += seconds
+            else:
+                self.edges_computed += edges
+                self.frames_rendered += frames
+                self.seconds += seconds
 
     def _visible_sets(self, groups: list[ViewGroup]) -> tuple[list[np.ndarray], int]:
         """visible_sets' answer, and how many frames it rendered (counted by the caller)."""
