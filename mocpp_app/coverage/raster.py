@@ -594,7 +594,9 @@ class RasterEngine:
                     fbo.clear(depth=1.0)
                     self._draw(self._depth, mvp, runs, self._passes)
                     ctx.depth_func = "=="
-                    self._draw_all(programs, mvp, runs)
+                    # Marking is a union over the fragments at the final depth: any order gives the
+                    # same set, and storage order joins the chunks in view into fewer draws.
+                    self._draw_all(programs, mvp, self._runs(np.flatnonzero(in_view[k])))
                     ctx.depth_func = "<"
                 else:
                     fbo.clear(color=(0, 0, 0, 0), depth=1.0)  # ID 0 = background
@@ -727,15 +729,13 @@ class RasterEngine:
             gap = np.linalg.norm(centre - group.eyes[k], axis=1) - radius
             yield k, mvp, self._runs(chunks[np.argsort(gap, kind="stable")])
 
-    def _runs(self, chunks: np.ndarray):
+    def _runs(self, chunks: np.ndarray) -> list[tuple[int, int]]:
         """Draw ranges (start face, face count) of the chunks in the given order, where a chunk that
         directly follows the previous one in storage joins its range."""
         starts = self.chunk_start[chunks]
         counts = self.chunk_count[chunks]
-        breaks = np.flatnonzero(starts[1:] != starts[:-1] + counts[:-1]) + 1
-        run_start = np.split(starts, breaks)
-        run_count = np.split(counts, breaks)
-        return [(s[0], c.sum()) for s, c in zip(run_start, run_count)]
+        first = np.r_[0, np.flatnonzero(starts[1:] != starts[:-1] + counts[:-1]) + 1]
+        return list(zip(starts[first].tolist(), np.add.reduceat(counts, first).tolist()))
 
     def close(self) -> None:
         self.ctx.release()
