@@ -200,10 +200,10 @@ class RunRegistry:
             if not isinstance(exc, MocppError):
                 traceback.print_exc()
             with self.lock:
-                entry.status = "failed"
                 entry.error = one_line(exc)
                 entry.live, entry.live_uids = (), ()
                 self._remap_selection(entry)
+                entry.status = "failed"  # last: who sees the run ended sees its selection remapped
                 self.version += 1
             self._notify("runs")
             return
@@ -213,7 +213,6 @@ class RunRegistry:
                     problem.close()
         with self.lock:
             entry.run = run
-            entry.status = "cancelled" if result.cancelled else "finished"
             entry.evaluations = int(run.get("evaluations") or entry.evaluations)
             entry.elapsed_s = float(run.get("runtime_s") or entry.elapsed_s)
             if run.get("hypervolume") is not None:
@@ -225,6 +224,9 @@ class RunRegistry:
                 entry.fraction = 1.0
             entry.live, entry.live_uids = (), ()
             self._remap_selection(entry)
+            # Last: a thread that polls `active` without the lock and sees the run ended must also
+            # see its selection remapped (CI caught a live selection read in between).
+            entry.status = "cancelled" if result.cancelled else "finished"
             self.version += 1
         self._notify("runs")
 
