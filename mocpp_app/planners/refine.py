@@ -275,19 +275,17 @@ def priced(cands: Candidates, w_trans: float, w_rot: float, min_edge: float, bel
     shortest_before = np.r_[np.inf, np.minimum.accumulate(length)]  # [a]: over edges 0..a-1
     shortest_after = np.r_[np.minimum.accumulate(length[::-1])[::-1], np.inf]  # [b]: edges b..n-2
     canon = _coordinate_ids(table)  # equal ids: equal coordinates (a new point may repeat an old one)
+    rows_of = np.arange(len(table))
     kinds, paths, energies, spans = [], [], [], []
     for kind, idx in cands.groups:
         if len(idx) == 0 or idx.shape[1] < 2:
             continue
         m = idx.shape[1]
-        k = min(m, n)
         rows = max(1, CHUNK_ELEMENTS // m)
         for start in range(0, len(idx), rows):
             block = idx[start : start + rows]
-            head = block[:, :k] != np.arange(k)
-            pre = np.where(head.any(axis=1), head.argmax(axis=1), k)
-            tail = block[:, m - k :][:, ::-1] != np.arange(n - 1, n - k - 1, -1)
-            suf = np.minimum(np.where(tail.any(axis=1), tail.argmax(axis=1), k), k - pre)
+            pre, hi = _spans(rows_of, block, n).T  # by table rows: the window a change touches
+            suf = n - hi
             a = np.maximum(pre - 2, 0)
             end_q = np.minimum(m - suf + 2, m)  # the candidate's window is its [a, end_q)
             end_c = np.minimum(n - suf + 2, n)  # the current path's is its [a, end_c)
